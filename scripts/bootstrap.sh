@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Create or update the project venv (.venv) idempotently: Python packages, then msg_defs built into it.
+# Re-running is cheap: each step is skipped while its inputs are unchanged (stamps in .venv/.unpose/).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+ROOT=$PWD
+VENV=${UNPOSE_VENV:-$ROOT/.venv}
+PY=${PYTHON:-python3.11}
+command -v "$PY" >/dev/null 2>&1 || PY=python3
+STAMPS=$VENV/.unpose
+log() { printf '[bootstrap] %s\n' "$*"; }
+
+if [ ! -x "$VENV/bin/python" ]; then
+  log "creating venv at $VENV with $($PY --version)"
+  "$PY" -m venv "$VENV"
+fi
+mkdir -p "$STAMPS"
+
+deps_hash=$(sha256sum pyproject.toml | cut -c1-16)
+if [ "$(cat "$STAMPS/deps" 2>/dev/null)" != "$deps_hash" ]; then
+  log "installing Python dependencies (torch CPU, ROS 2 Jazzy wheels, open3d, gtsam, rosbags, ...)"
+  "$VENV/bin/python" -m pip install -q --upgrade pip
+  "$VENV/bin/python" -m pip install -q -e ".[ros,test]"
+  echo "$deps_hash" > "$STAMPS/deps"
+fi
+
+msgs_hash=$(find msg_defs -type f | sort | xargs sha256sum | sha256sum | cut -c1-16)
+if [ "$(cat "$STAMPS/msgs" 2>/dev/null)" != "$msgs_hash-$deps_hash" ]; then
+  for pkg in tf2_msgs unpose_msgs; do
+    log "building $pkg into the venv"
+    build=$ROOT/build/$pkg
+    rm -rf "$build" && mkdir -p "$build"
+    (cd "$build" && cmake "$ROOT/msg_defs/$pkg" -DCMAKE_INSTALL_PREFIX="$VENV" -DCMAKE_PREFIX_PATH="$VENV" \
+        -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF -DCMAKE_BUILD_TYPE=Release >cmake.log 2>&1 \
+      && make -j"$(nproc)" install >make.log 2>&1) || { tail -40 "$build"/*.log; exit 1; }
+  done
+  echo "$msgs_hash-$deps_hash" > "$STAMPS/msgs"
+fi
+"$VENV/bin/python" -c "from unpose_msgs.msg import Keyframe, ObjectArray; from tf2_msgs.msg import TFMessage"
+log "ready: $VENV"

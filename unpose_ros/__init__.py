@@ -1,0 +1,1 @@
+"""UnPose-ROS nodes: thin rclpy adapters over unpose_core."""

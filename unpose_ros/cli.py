@@ -1,0 +1,31 @@
+"""``unpose``: one command with subcommands; each imports only what it needs."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Sequence
+from importlib import import_module
+
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("unpose_ros.demo", "replay the bundled bag across processes and report per topic"),
+    "play": ("unpose_ros.bag_player", "publish a rosbag2 (MCAP or sqlite3) into the ROS graph"),
+    "monitor": ("unpose_ros.topic_monitor", "report what arrives on topics"),
+    "make-bag": ("unpose_core.io.make_bag", "convert a BOP scene into a RealSense-shaped rosbag2"),
+    "bag-info": ("unpose_core.io.bag_info", "list a bag's topics, types, counts and sync drops"),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Dispatch to a subcommand's ``main``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help") or args[0] not in SUBCOMMANDS:
+        width = max(map(len, SUBCOMMANDS))
+        lines = [f"  {name:<{width}}  {text}" for name, (_, text) in SUBCOMMANDS.items()]
+        print("usage: unpose <command> [args]\n\ncommands:\n" + "\n".join(lines))  # noqa: T201
+        return 0 if args and args[0] in ("-h", "--help") else 2
+    entry: Callable[[list[str]], int] = import_module(SUBCOMMANDS[args[0]][0]).main
+    return int(entry(args[1:]) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
