@@ -1,0 +1,33 @@
+"""Shared fixtures: ROS isolation per test, paths to bundled and shared data."""
+
+from __future__ import annotations
+
+import itertools
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE_BAG = ROOT / "bags" / "lmo_scene2"
+SHARED_DATA = Path(os.environ.get("UNPOSE_SHARED_DATA", ROOT.parent / "shared" / "data"))
+_domains = itertools.count()
+
+
+@pytest.fixture
+def ros_env(monkeypatch: pytest.MonkeyPatch) -> Iterator[dict[str, str]]:
+    """A unique ROS_DOMAIN_ID and localhost-only discovery, for this process and its children."""
+    domain = 1 + (os.getpid() * 7 + next(_domains)) % 100
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    yield dict(os.environ)
+
+
+@pytest.fixture
+def lmo_scene() -> Path:
+    """The LM-O scene in ../shared/data; skips when absent."""
+    path = SHARED_DATA / "lmo_scene2" / "test" / "000002"
+    if not path.is_dir():
+        pytest.skip(f"shared data not found at {path} (set UNPOSE_SHARED_DATA)")
+    return path

@@ -1,0 +1,95 @@
+"""Command-line tools: make-bag from a BOP scene, bag-info, and the demo across processes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import ROOT, SAMPLE_BAG
+
+from unpose_core.io import topics
+from unpose_core.io.bags import BagReader
+from unpose_core.io.bop import BopScene
+from unpose_core.io.errors import DatasetError
+from unpose_core.io.make_bag import MakeBagConfig, make_bag
+from unpose_core.io.rgbd_stream import iter_bag_frames
+from unpose_core.io.sync import SyncStats
+
+UNPOSE = [sys.executable, "-m", "unpose_ros.cli"]
+
+
+@pytest.mark.parametrize(("images", "storage"), [("both", "mcap"), ("raw", "sqlite3")])
+def test_make_bag_reproduces_the_bop_scene(tmp_path: Path, lmo_scene: Path, images: str, storage: str) -> None:
+    out = tmp_path / "bag"
+    counts = make_bag(MakeBagConfig(lmo_scene, out, (1, 11), max_frames=3, stride=2, images=images,  # type: ignore[arg-type]
+                                    storage=storage), progress=False)  # type: ignore[arg-type]
+    assert counts[topics.GROUND_TRUTH] == 3
+    scene = BopScene(lmo_scene)
+    im_ids = scene.image_ids[0:6:2]
+    frames = list(iter_bag_frames(out, stats=(stats := SyncStats())))
+    assert len(frames) == 3 and stats.total_dropped == 0
+    for frame, im_id in zip(frames, im_ids, strict=True):
+        np.testing.assert_array_equal(frame.color, scene.rgb(im_id))  # raw topics are picked first
+        np.testing.assert_allclose(frame.depth, scene.depth(im_id), atol=1e-6)
+        np.testing.assert_array_equal(frame.labels, scene.label_image(im_id, [1, 11]))
+        assert frame.object_ids() == [1, 11]
+    with BagReader(out) as bag:
+        gt = bag.deserialize(next(bag.messages([topics.GROUND_TRUTH])))
+    T = scene.ground_truth(im_ids[0])[0].T_camera_object
+    pos = gt.objects[0].pose.pose.position  # type: ignore[attr-defined]
+    np.testing.assert_allclose([pos.x, pos.y, pos.z], T[:3, 3], atol=1e-9)
+    assert gt.objects[0].bbox_size.x > 0.01  # type: ignore[attr-defined]
+
+
+def test_make_bag_rejects_unknown_object_listing_present_ones(tmp_path: Path, lmo_scene: Path) -> None:
+    with pytest.raises(DatasetError, match=r"objects \[99\] are not annotated .* present: \[1, 10, 11\]"):
+        make_bag(MakeBagConfig(lmo_scene, tmp_path / "bag", (99,)), progress=False)
+
+
+def test_bop_scene_names_missing_file_and_key(tmp_path: Path) -> None:
+    with pytest.raises(DatasetError, match="does not exist"):
+        BopScene(tmp_path / "none")
+    (tmp_path / "scene_camera.json").write_text('{"0": {"depth_scale": 1.0}}')
+    with pytest.raises(DatasetError, match="missing file .*scene_gt.json"):
+        BopScene(tmp_path)
+    (tmp_path / "scene_gt.json").write_text("{not json")
+    with pytest.raises(DatasetError, match="malformed JSON in .*scene_gt.json"):
+        BopScene(tmp_path)
+    (tmp_path / "scene_gt.json").write_text('{"0": [{"cam_R_m2c": [1, 0, 0, 0, 1, 0, 0, 0, 1]}]}')
+    with pytest.raises(DatasetError, match="scene_gt.json: missing key 'cam_t_m2c'"):
+        BopScene(tmp_path).ground_truth(0)
+
+
+def test_bag_info_lists_topics_and_sync() -> None:
+    out = subprocess.run([*UNPOSE, "bag-info", str(SAMPLE_BAG)], capture_output=True, text=True, check=True,
+                         cwd=ROOT)
+    assert "unpose_msgs/msg/ObjectArray" in out.stdout
+    assert "RGB-D + mask frames: 150; sync: 150 groups, dropped: none" in out.stdout
+
+
+def test_bag_info_on_missing_bag_exits_2_with_message(tmp_path: Path) -> None:
+    out = subprocess.run([*UNPOSE, "bag-info", str(tmp_path / "x")], capture_output=True, text=True, check=False)
+    assert out.returncode == 2 and "does not exist" in out.stdout
+
+
+def test_demo_replays_sample_bag_across_processes_with_nothing_lost(ros_env: dict[str, str]) -> None:
+    out = subprocess.run([*UNPOSE, "demo", "--rate", "0", "--timeout", "120"], capture_output=True, text=True,
+                         env=ros_env, check=False, timeout=180)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "all messages arrived and decoded" in out.stdout
+    assert "values [1, 10, 11]" in out.stdout
+    assert "Traceback" not in out.stderr
+
+
+def test_player_reports_missing_topic_clearly(ros_env: dict[str, str]) -> None:
+    out = subprocess.run([*UNPOSE, "play", str(SAMPLE_BAG), "--topics", "/nope", "--wait-for-subscribers", "0"],
+                         capture_output=True, text=True, env=ros_env, check=False, timeout=60)
+    assert out.returncode == 2 and "lacks topics ['/nope']" in out.stdout
+
+
+def test_unknown_subcommand_prints_usage() -> None:
+    out = subprocess.run([*UNPOSE, "frobnicate"], capture_output=True, text=True, check=False)
+    assert out.returncode == 2 and "make-bag" in out.stdout
