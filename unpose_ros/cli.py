@@ -11,6 +11,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "play": ("unpose_ros.bag_player", "publish a rosbag2 (MCAP or sqlite3) into the ROS graph"),
     "monitor": ("unpose_ros.topic_monitor", "report what arrives on topics"),
     "make-bag": ("unpose_core.io.make_bag", "convert a BOP scene into a RealSense-shaped rosbag2"),
+    "make-synthetic": ("unpose_core.sim.sequence", "render synthetic RGB-D scenes of meshes in the BOP layout"),
+    "bench": ("unpose_core.eval.bench", "run a method over the reference-view protocol and score it"),
     "bag-info": ("unpose_core.io.bag_info", "list a bag's topics, types, counts and sync drops"),
 }
 

@@ -1,0 +1,1 @@
+"""Evaluation: pose and reconstruction metrics, the reference-view protocol, methods, benchmark."""

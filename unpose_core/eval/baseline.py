@@ -1,0 +1,133 @@
+"""Classical baseline: observed points + global registration (Open3D).
+
+Model: the fused, voxel-downsampled masked point clouds of the reference views. With unknown
+reference poses, each reference is registered to the model built so far (initialised from
+odometry, from the previous reference, and from FPFH + RANSAC; the best point-to-plane ICP fit wins).
+Test frames: FPFH + RANSAC global registration of the model to the frame's masked cloud, refined by
+point-to-plane ICP. No learned component, no prior: it measures what the harness measures.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from unpose_core._open3d import o3d
+from unpose_core.eval.methods import PoseResult, Reconstruction
+from unpose_core.eval.protocol import Observation, ReferenceView
+from unpose_core.geometry.pointcloud import backproject, transform
+from unpose_core.interfaces import FloatArray
+
+log = logging.getLogger(__name__)
+reg = o3d.pipelines.registration
+
+
+@dataclass(frozen=True)
+class BaselineConfig:
+    """Parameters of the observed-points baseline."""
+
+    voxel_fraction: float = 1 / 40
+    """Voxel size as a fraction of the model's extent (clamped to [voxel_min_m, voxel_max_m])."""
+    voxel_min_m: float = 0.002
+    voxel_max_m: float = 0.008
+    ransac_iterations: int = 50_000
+    ransac_confidence: float = 0.999
+    icp_iterations: int = 30
+    min_points: int = 30
+    """Fewer valid masked points than this and the frame is given up."""
+
+
+def _cloud(points: FloatArray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+
+
+class ObservedPointsBaseline:
+    """The ``baseline`` method of ``unpose bench``."""
+
+    name = "baseline"
+
+    def __init__(self, cfg: BaselineConfig | None = None, seed: int = 0) -> None:
+        """Create an empty model."""
+        self.cfg = cfg or BaselineConfig()
+        self.seed = seed
+        self.voxel = self.cfg.voxel_max_m
+        self.model: o3d.geometry.PointCloud | None = None
+        self.model_fpfh: reg.Feature | None = None
+
+    # -- features --------------------------------------------------------------------------------
+    def _prepare(self, points: FloatArray) -> tuple[o3d.geometry.PointCloud, reg.Feature]:
+        pcd = _cloud(points).voxel_down_sample(self.voxel)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2.5 * self.voxel, max_nn=30))
+        fpfh = reg.compute_fpfh_feature(pcd, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * self.voxel, max_nn=100))
+        return pcd, fpfh
+
+    def _global(self, src: o3d.geometry.PointCloud, src_f: reg.Feature, dst: o3d.geometry.PointCloud,
+                dst_f: reg.Feature) -> FloatArray:
+        """T_dst_src from FPFH + RANSAC."""
+        o3d.utility.random.seed(self.seed)
+        dist = 1.5 * self.voxel
+        result = reg.registration_ransac_based_on_feature_matching(
+            src, dst, src_f, dst_f, True, dist, reg.TransformationEstimationPointToPoint(False), 3,
+            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(dist)],
+            reg.RANSACConvergenceCriteria(self.cfg.ransac_iterations, self.cfg.ransac_confidence))
+        return np.asarray(result.transformation)
+
+    def _icp(self, src: o3d.geometry.PointCloud, dst: o3d.geometry.PointCloud, init: FloatArray) -> tuple[FloatArray, float, float]:
+        """Point-to-plane ICP (dst needs normals); returns (T_dst_src, fitness, inlier rmse)."""
+        result = reg.registration_icp(src, dst, 2.0 * self.voxel, init, reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=self.cfg.icp_iterations))
+        return np.asarray(result.transformation), float(result.fitness), float(result.inlier_rmse)
+
+    # -- method interface ------------------------------------------------------------------------
+    def reconstruct(self, references: Sequence[ReferenceView]) -> Reconstruction:
+        """Fuse the reference clouds in the object frame (estimating unknown reference poses)."""
+        clouds = [backproject(r.observation.frame.depth, r.observation.frame.intrinsics, r.observation.mask)[0]
+                  for r in references]
+        first = references[0]
+        if first.T_object_camera is None:
+            msg = "the first reference must carry its pose: it fixes the object frame"
+            raise ValueError(msg)
+        extent = float(np.ptp(clouds[0], axis=0).max()) if len(clouds[0]) else 0.1
+        self.voxel = float(np.clip(extent * self.cfg.voxel_fraction, self.cfg.voxel_min_m, self.cfg.voxel_max_m))
+        poses: dict[int, FloatArray] = {}
+        fused: list[FloatArray] = []
+        prev = first.T_object_camera
+        for ref, pts in zip(references, clouds, strict=True):
+            T = ref.T_object_camera
+            if T is None:
+                T = self._register_reference(ref, pts, fused, prev, first)
+            poses[ref.observation.im_id] = T
+            fused.append(transform(T, pts))
+            prev = T
+        self.model, self.model_fpfh = self._prepare(np.concatenate(fused))
+        return Reconstruction(np.asarray(self.model.points), None, poses)
+
+    def _register_reference(self, ref: ReferenceView, pts: FloatArray, fused: list[FloatArray], prev: FloatArray,
+                            first: ReferenceView) -> FloatArray:
+        if len(pts) < self.cfg.min_points:
+            return prev
+        model, model_f = self._prepare(np.concatenate(fused))
+        frame, frame_f = self._prepare(pts)
+        inits = [prev, self._global(frame, frame_f, model, model_f)]
+        if ref.odometry_T_ref0_camera is not None and first.T_object_camera is not None:
+            inits.insert(0, first.T_object_camera @ ref.odometry_T_ref0_camera)
+        fits = [self._icp(frame, model, init) for init in inits]
+        return max(fits, key=lambda f: (f[1], -f[2]))[0]
+
+    def estimate(self, observation: Observation) -> PoseResult:
+        """Global registration + ICP of the model to this frame's masked cloud."""
+        if self.model is None or self.model_fpfh is None:
+            msg = "reconstruct() must run before estimate()"
+            raise RuntimeError(msg)
+        pts, _ = backproject(observation.frame.depth, observation.frame.intrinsics, observation.mask)
+        if len(pts) < self.cfg.min_points:
+            return PoseResult(None)
+        scene, scene_f = self._prepare(pts)
+        if len(scene.points) < 5:
+            return PoseResult(None)
+        T0 = self._global(self.model, self.model_fpfh, scene, scene_f)
+        T, fitness, _ = self._icp(self.model, scene, T0)
+        return PoseResult(T, fitness)

@@ -1,0 +1,54 @@
+"""The interface every benchmarked method implements, and the registry of methods."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from unpose_core.eval.protocol import Observation, ReferenceView
+from unpose_core.interfaces import FloatArray, UInt8Array
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """A method's object model after the reference frames."""
+
+    points: FloatArray
+    """(N, 3) surface points in the object frame, metres (for Chamfer / F-score)."""
+    colors: UInt8Array | None
+    reference_poses: dict[int, FloatArray] = field(default_factory=dict)
+    """im_id -> estimated T_object_camera of each reference (scored in setting 'estimated')."""
+
+
+@dataclass(frozen=True)
+class PoseResult:
+    """One test-frame estimate; ``T_camera_object`` None means the method gave up (scored as failure)."""
+
+    T_camera_object: FloatArray | None
+    score: float = 0.0
+
+
+class PoseMethod(Protocol):
+    """Reconstruct from reference views, then estimate test frames handed over in time order."""
+
+    name: str
+
+    def reconstruct(self, references: Sequence[ReferenceView]) -> Reconstruction:
+        """Build the model; references with ``T_object_camera=None`` need their poses estimated."""
+        ...
+
+    def estimate(self, observation: Observation) -> PoseResult:
+        """Pose of the object in one test frame (may use the method's own earlier estimates)."""
+        ...
+
+
+MethodFactory = Callable[[int], PoseMethod]
+"""Builds a fresh method for one (object, N, setting) run, given a seed."""
+
+
+def method_registry() -> dict[str, MethodFactory]:
+    """Name -> factory of every available method (imports are lazy so heavy methods cost nothing here)."""
+    from unpose_core.eval.baseline import ObservedPointsBaseline  # noqa: PLC0415
+
+    return {"baseline": lambda seed: ObservedPointsBaseline(seed=seed)}

@@ -1,0 +1,38 @@
+"""Back-projection of depth into points and rigid transforms of point sets."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from unpose_core.interfaces import CameraIntrinsics, Float32Array, FloatArray, UInt8Array
+
+
+def backproject(depth: Float32Array, intr: CameraIntrinsics, mask: npt.NDArray[np.generic] | None = None,
+                color: UInt8Array | None = None) -> tuple[FloatArray, UInt8Array | None]:
+    """Camera-frame points (N, 3) of the valid (depth > 0) pixels inside ``mask``, and their colours."""
+    valid = depth > 0
+    if mask is not None:
+        valid &= mask.astype(bool)
+    v, u = np.nonzero(valid)
+    z = depth[v, u].astype(np.float64)
+    pts = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
+    return pts, (None if color is None else color[v, u])
+
+
+def transform(T: npt.ArrayLike, points: FloatArray) -> FloatArray:
+    """``T @ p`` for (N, 3) points."""
+    M = np.asarray(T, dtype=np.float64)
+    return points @ M[:3, :3].T + M[:3, 3]
+
+
+def project(points_camera: FloatArray, intr: CameraIntrinsics) -> FloatArray:
+    """Pixel coordinates (N, 2) of camera-frame points (z > 0 assumed)."""
+    z = points_camera[:, 2]
+    return np.stack([points_camera[:, 0] * intr.fx / z + intr.cx, points_camera[:, 1] * intr.fy / z + intr.cy], 1)
+
+
+def rotation_angle_deg(R_a: FloatArray, R_b: FloatArray) -> float:
+    """Angle of the rotation between two rotation matrices, degrees."""
+    cos = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
