@@ -4,7 +4,7 @@ PY := $(VENV)/bin/python
 SHARED ?= ../shared/data
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: setup demo test test-slow sample-bag clean
+.PHONY: setup demo test test-slow sample-bag synthetic bench bench-lmo bench-synthetic clean
 
 setup:
 	@./scripts/bootstrap.sh
@@ -23,6 +23,27 @@ sample-bag: setup
 	rm -rf bags/lmo_scene2
 	$(VENV)/bin/unpose make-bag $(SHARED)/lmo_scene2/test/000002 bags/lmo_scene2 \
 	    --objects 1 10 11 --max-frames 150 --fps 10 --images compressed --jpeg-quality 85
+
+# Benchmarks (need ../shared/data). Results: out/<name>/results.{json,md}, curves.png, overlays.
+METHOD ?= baseline
+YCBV := $(SHARED)/ycbv_models
+SYN_OBJECTS := 003_cracker_box 004_sugar_box 025_mug 035_power_drill 021_bleach_cleanser
+
+synthetic: setup
+	rm -rf out/syn_ycbv
+	$(VENV)/bin/unpose make-synthetic out/syn_ycbv $(foreach o,$(SYN_OBJECTS),$(YCBV)/$(o)/textured.obj) \
+	    --occluder $(YCBV)/061_foam_brick/textured.obj --frames 60
+
+bench-lmo: setup
+	$(VENV)/bin/unpose bench --method $(METHOD) --dataset $(SHARED)/lmo_scene2 --objects 1 10 11 \
+	    --views 1 8 16 --out out/bench_lmo_$(METHOD)
+
+bench-synthetic: setup
+	test -d out/syn_ycbv || $(MAKE) synthetic
+	$(VENV)/bin/unpose bench --method $(METHOD) --dataset out/syn_ycbv --objects 2 3 12 14 15 \
+	    --views 1 8 16 --out out/bench_syn_$(METHOD)
+
+bench: bench-lmo bench-synthetic
 
 clean:
 	rm -rf build $(VENV)

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -93,3 +95,19 @@ def test_player_reports_missing_topic_clearly(ros_env: dict[str, str]) -> None:
 def test_unknown_subcommand_prints_usage() -> None:
     out = subprocess.run([*UNPOSE, "frobnicate"], capture_output=True, text=True, check=False)
     assert out.returncode == 2 and "make-bag" in out.stdout
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_monitor_stops_on_signal_with_a_report_and_no_traceback(ros_env: dict[str, str], tmp_path: Path,
+                                                               sig: signal.Signals) -> None:
+    ready = tmp_path / "ready"
+    proc = subprocess.Popen([*UNPOSE, "monitor", "/x:sensor_msgs/msg/Image", "--ready-file", str(ready)],
+                            env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 30
+    while not ready.exists() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0
+    assert "| /x | sensor_msgs/msg/Image | 0 |" in out
+    assert "Traceback" not in err

@@ -111,6 +111,11 @@ class TopicMonitor(Node):
         return "\n".join(rows)
 
 
+def _raise_keyboard_interrupt(signum: int, frame: object) -> None:
+    """SIGTERM ends the report like SIGINT does, so a launcher can stop the monitor cleanly."""
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``unpose monitor TOPIC:TYPE ...``: report until idle for --idle-timeout seconds or SIGINT."""
     p = argparse.ArgumentParser(prog="unpose monitor", description=__doc__)
@@ -123,8 +128,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     topics = dict(pair.rsplit(":", 1) for pair in args.topics)
     rclpy.init(args=["unpose_topic_monitor", *ros_args])
     node = TopicMonitor(topics)
-    # SIGTERM ends the report like SIGINT does, so a launcher can stop us cleanly.
-    signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt))
+    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
     if args.ready_file:
         open(args.ready_file, "w").close()  # noqa: PTH123, SIM115
     started = time.monotonic()
