@@ -49,6 +49,22 @@ def markdown_table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def summary_table(results: dict[str, Any]) -> str:
+    """One row per (setting, N) with each metric averaged over objects: the README's table."""
+    by_key: dict[tuple[str, int], list[dict[str, Any]]] = defaultdict(list)
+    for r in results["runs"]:
+        by_key[(r["setting"], r["views"])].append(r)
+    lines = ["| method | poses | N | " + " | ".join(label for _, label in METRICS) + " |",
+             "|---|---|---:|" + "---:|" * len(METRICS)]
+    for (setting, n), runs in sorted(by_key.items(), key=lambda kv: (kv[0][0] != "known", kv[0][1])):
+        cells = []
+        for key, _ in METRICS:
+            vals = [v for v in (_value(r, key) for r in runs) if np.isfinite(v)]
+            cells.append(f"{np.mean(vals):.1f}" if vals else "nan")
+        lines.append(f"| {results['method']} | {setting} | {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def plot_curves(results: dict[str, Any], path: Path) -> None:
     """Accuracy-vs-threshold curves of ADD and ADD-S, one line per (setting, N), all objects pooled."""
     import matplotlib as mpl  # noqa: PLC0415
@@ -115,7 +131,9 @@ def draw_overlays(results: dict[str, Any], out: Path, count: int) -> list[Path]:
 def write_report(results: dict[str, Any], out: Path, overlays: int = 3) -> str:
     """Write results.md, curves.png and overlays; returns the Markdown table."""
     table = markdown_table(results)
-    (out / "results.md").write_text(f"# {results['method']} on {results['dataset']}\n\n{table}\n")
+    summary = summary_table(results)
+    (out / "results.md").write_text(f"# {results['method']} on {results['dataset']}\n\n"
+                                    f"## Mean over objects\n\n{summary}\n\n## Per object\n\n{table}\n")
     plot_curves(results, out / "curves.png")
     draw_overlays(results, out, overlays)
     return table
