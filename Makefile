@@ -3,6 +3,8 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SHARED ?= ../shared/data
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+# OpenMP threads that spin-wait starve each other on a 2-core machine (measured 20x slower mapping).
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: setup demo test test-slow sample-bag synthetic bench bench-lmo bench-synthetic clean
 

@@ -14,6 +14,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "make-synthetic": ("unpose_core.sim.sequence", "render synthetic RGB-D scenes of meshes in the BOP layout"),
     "bench": ("unpose_core.eval.bench", "run a method over the reference-view protocol and score it"),
     "bag-info": ("unpose_core.io.bag_info", "list a bag's topics, types, counts and sync drops"),
+    "bench-field": ("unpose_core.gaussians.bench", "time the Gaussian renderer and score field reconstruction"),
     "bench-prior": ("unpose_core.prior.bench_prior", "score the embedded prior's completion and variance"),
     "bench-uncertainty": ("unpose_core.prior.bench_uncertainty", "time the LLLA/DDIM uncertainty engine"),
     "wonder3d": ("unpose_core.prior.wonder3d.run", "run the Wonder3D prior from a local checkpoint folder"),

@@ -1,0 +1,163 @@
+"""Reconstruction benchmark: map a YCB-V object from N synthetic RGB-D views with known poses.
+
+Views are ray-cast from the textured mesh (:mod:`unpose_core.sim`) on an orbit around the object
+(distance 0.4-0.6 m, elevation 10-60 deg). Colour is rendered at 3x and box-filtered, like a camera
+integrating over its pixels (point-sampled texture aliases: 1x vs 4x differ by ~23 dB PSNR on the
+cracker box); depth and mask are point samples. Held-out views come from a different orbit and are
+never mapped.
+
+Metrics: Chamfer distance (mean of both directions) and F-score at 5 mm between the centres of the
+Gaussians at least 50% opaque and 200k points sampled on the mesh; on held-out views PSNR inside the
+object mask and over the whole image (black background), and the L1 error of the silhouette-normalised
+rendered depth over the object's pixels.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from unpose_core.eval.metrics import reconstruction_score
+from unpose_core.gaussians.camera import scale_intrinsics
+from unpose_core.gaussians.mapping import Keyframe, MappingConfig
+from unpose_core.gaussians.render import render
+from unpose_core.interfaces import CameraIntrinsics
+from unpose_core.sim.mesh import load_mesh
+from unpose_core.sim.render import render_rgbd
+from unpose_core.sim.trajectory import orbit_poses
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+    from unpose_core.gaussians.field import GaussianField
+    from unpose_core.interfaces import FloatArray
+    from unpose_core.sim.mesh import TexturedMesh
+
+log = logging.getLogger(__name__)
+
+CAMERA_320x240 = CameraIntrinsics(320, 240, 307.5, 307.5, 159.5, 119.5)
+"""D435-like colour camera (fx = fy = 615 at 640x480) at half resolution."""
+SUPERSAMPLING = 3
+"""Colour is ray-cast at this many samples per pixel side and averaged."""
+
+
+@dataclass(frozen=True)
+class ReconSchedule:
+    """How many mapping iterations a run gets."""
+
+    iterations_per_view: int = 20
+    """Adam steps after each added keyframe (over all keyframes so far)."""
+    final_iterations_per_view: int = 8
+    """Steps of the final pass over all keyframes, per keyframe."""
+    min_final_iterations: int = 60
+    """At least this many final steps (matters for 1 view)."""
+
+
+@dataclass(frozen=True)
+class View:
+    """One synthetic RGB-D view."""
+
+    color: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
+    T_object_camera: FloatArray
+
+
+@dataclass(frozen=True)
+class ReconResult:
+    """Scores of one (object, number of views) run."""
+
+    object: str
+    views: int
+    chamfer_mm: float
+    accuracy_mm: float
+    completeness_mm: float
+    fscore_5mm: float
+    psnr_mask_db: float
+    psnr_full_db: float
+    depth_l1_mm: float
+    coverage: float
+    """Fraction of held-out object pixels with rendered silhouette > 0.5."""
+    gaussians: int
+    map_seconds: float
+
+    def as_dict(self) -> dict[str, float | int | str]:
+        """JSON-ready fields."""
+        return asdict(self)
+
+
+def synth_view(mesh: TexturedMesh, T_object_camera: FloatArray, intr: CameraIntrinsics) -> View:
+    """Ray-cast one view: supersampled colour, point-sampled depth and mask."""
+    T_camera_object: FloatArray = np.asarray(np.linalg.inv(T_object_camera), dtype=np.float64)
+    point = render_rgbd({1: mesh}, {1: T_camera_object}, intr)
+    fine = render_rgbd({1: mesh}, {1: T_camera_object}, scale_intrinsics(intr, SUPERSAMPLING))
+    s, h, w = SUPERSAMPLING, intr.height, intr.width
+    color = fine.color.astype(np.float64).reshape(h, s, w, s, 3).mean(axis=(1, 3))
+    return View(np.round(color).astype(np.uint8), point.depth, point.labels == 1, T_object_camera)
+
+
+def orbit(mesh: TexturedMesh, n: int, seed: int) -> list[FloatArray]:
+    """``n`` camera poses ``T_object_camera`` around the mesh's bounding-box centre."""
+    centre = 0.5 * (mesh.vertices.max(axis=0) + mesh.vertices.min(axis=0))
+    return orbit_poses(n, radius_m=(0.4, 0.6), elevation_deg=(10.0, 60.0), seed=seed, target=centre)
+
+
+def held_out_scores(field: GaussianField, views: list[View], intr: CameraIntrinsics,
+                    cfg: MappingConfig) -> tuple[float, float, float, float]:
+    """Mean masked PSNR, full-image PSNR, depth L1 (m) and coverage over held-out views."""
+    psnr_mask, psnr_full, depth_l1, coverage = [], [], [], []
+    with torch.no_grad():
+        for v in views:
+            out = render(field, intr, np.linalg.inv(v.T_object_camera), settings=cfg.render)
+            err2 = ((out.color.clamp(0, 1).cpu().numpy() - v.color / 255.0) ** 2).mean(axis=-1)
+            psnr_mask.append(-10 * np.log10(max(float(err2[v.mask].mean()), 1e-12)))
+            psnr_full.append(-10 * np.log10(max(float(err2.mean()), 1e-12)))
+            valid = v.mask & (v.depth > 0)
+            depth = out.normalized_depth().cpu().numpy()
+            depth_l1.append(float(np.abs(depth - v.depth)[valid].mean()))
+            coverage.append(float((out.silhouette.cpu().numpy()[valid] > 0.5).mean()))
+    return (float(np.mean(psnr_mask)), float(np.mean(psnr_full)), float(np.mean(depth_l1)),
+            float(np.mean(coverage)))
+
+
+def reconstruct(train: list[View], intr: CameraIntrinsics, cfg: MappingConfig,
+                schedule: ReconSchedule) -> tuple[GaussianField, float]:
+    """Map the views in order; returns the field and the mapping wall time (s)."""
+    t0 = time.perf_counter()
+    mapper = cfg.setup()
+    for v in train:
+        mapper.add_keyframe(Keyframe(v.color, v.depth, v.mask, intr, v.T_object_camera))
+        mapper.optimize(schedule.iterations_per_view)
+    final = max(schedule.final_iterations_per_view * len(train), schedule.min_final_iterations)
+    stats = mapper.optimize(final)
+    log.info("mapped %d views: %d Gaussians, final loss %.4f -> %.4f", len(train), stats.num_gaussians,
+             stats.first_loss, stats.last_loss)
+    return mapper.field, time.perf_counter() - t0
+
+
+def run_object(mesh_path: Path, view_counts: list[int], *, held_out: int = 4, seed: int = 0,  # noqa: PLR0913
+               intr: CameraIntrinsics = CAMERA_320x240, cfg: MappingConfig | None = None,
+               schedule: ReconSchedule | None = None) -> list[ReconResult]:
+    """All view counts for one mesh (views of a smaller count are a prefix of the larger orbit's views)."""
+    cfg, schedule = cfg or MappingConfig(), schedule or ReconSchedule()
+    mesh = load_mesh(mesh_path)
+    name = mesh.name
+    gt_points, _ = mesh.sample_surface(200_000, seed=seed)
+    tests = [synth_view(mesh, T, intr) for T in orbit(mesh, held_out, seed + 1000)]
+    results = []
+    for n in view_counts:
+        train = [synth_view(mesh, T, intr) for T in orbit(mesh, n, seed)]
+        field, seconds = reconstruct(train, intr, cfg, schedule)
+        points, _ = field.point_cloud(0.5)
+        score = reconstruction_score(points, gt_points, threshold_m=0.005)
+        psnr_mask, psnr_full, depth_l1, coverage = held_out_scores(field, tests, intr, cfg)
+        result = ReconResult(name, n, score.chamfer_mm, score.accuracy_mm, score.completeness_mm, score.fscore,
+                             psnr_mask, psnr_full, depth_l1 * 1e3, coverage, field.num, seconds)
+        log.info("%s", result)
+        results.append(result)
+    return results
