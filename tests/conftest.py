@@ -31,3 +31,15 @@ def lmo_scene() -> Path:
     if not path.is_dir():
         pytest.skip(f"shared data not found at {path} (set UNPOSE_SHARED_DATA)")
     return path
+
+
+@pytest.fixture
+def single_torch_thread() -> Iterator[None]:
+    """Run torch single-threaded: with libgomp's default spin-waiting, two threads on two shared cores
+    ran the Gaussian tests up to 20x slower than one (see unpose_core/gaussians/bench.py)."""
+    import torch  # noqa: PLC0415 - only the tests that ask for it pay the import
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

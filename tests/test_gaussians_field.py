@@ -18,21 +18,13 @@ from unpose_core.gaussians import (
 from unpose_core.interfaces import CameraIntrinsics
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
     from pathlib import Path
 
 INTR = CameraIntrinsics(128, 96, 150.0, 150.0, 63.5, 47.5)
 RADIUS = 0.06
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    """Run single-threaded: with libgomp's default spin-waiting, two threads on two shared cores ran these
-    tests up to 20x slower than one (see unpose_core/gaussians/bench.py)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def look_at(eye: np.ndarray) -> np.ndarray:

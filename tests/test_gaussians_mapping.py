@@ -22,18 +22,10 @@ from unpose_core.gaussians.adam import FieldAdam
 from unpose_core.gaussians.densify import prune_keep_mask
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
     from pathlib import Path
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    """Run single-threaded: with libgomp's default spin-waiting, two threads on two shared cores ran these
-    tests up to 20x slower than one (see unpose_core/gaussians/bench.py)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 def eye(azimuth_deg: float, elevation_deg: float, distance: float = 0.3) -> np.ndarray:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
-
 import numpy as np
 import pytest
 import scipy.linalg
@@ -23,9 +21,6 @@ from unpose_core.gaussians import (
 from unpose_core.gaussians.gsplat_backend import gsplat_available
 from unpose_core.gaussians.reference import DenseReferenceBackend
 from unpose_core.interfaces import CameraIntrinsics
-
-if TYPE_CHECKING:
-    from collections.abc import Iterator
 
 DENSE = DenseReferenceBackend()
 # Thresholds (cutoff ellipse, alpha_min, transmittance cut) make the image piecewise smooth; finite
@@ -52,14 +47,7 @@ def camera_pose(distance: float = 0.4) -> np.ndarray:
 INTR = CameraIntrinsics(24, 20, 30.0, 32.0, 11.5, 9.7)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    """Run single-threaded: with libgomp's default spin-waiting, two threads on two shared cores ran these
-    tests up to 20x slower than one (see unpose_core/gaussians/bench.py)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
 
 
 @pytest.mark.parametrize("orthographic", [False, True])
