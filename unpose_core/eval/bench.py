@@ -169,10 +169,11 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         msg = f"unknown method {cfg.method!r}; available: {sorted(method_registry())}"
         raise DatasetError(msg)
     jobs = []
-    for scene_dir in _scene_dirs(cfg.dataset, cfg.scenes):
+    scene_dirs = _scene_dirs(cfg.dataset, cfg.scenes)
+    for scene_dir in scene_dirs:
         scene = BopScene(scene_dir)
         wanted = [o for o in (cfg.objects or scene.object_ids) if o in scene.object_ids]
-        if cfg.objects and not wanted and len(_scene_dirs(cfg.dataset, cfg.scenes)) == 1:
+        if cfg.objects and not wanted and len(scene_dirs) == 1:
             msg = f"objects {list(cfg.objects)} are not annotated in {scene_dir}; present: {scene.object_ids}"
             raise DatasetError(msg)
         models_dir = scene_dir.parent.parent / "models"

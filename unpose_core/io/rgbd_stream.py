@@ -5,9 +5,10 @@ from __future__ import annotations
 import logging
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 from unpose_core.interfaces import RgbdFrame
-from unpose_core.io.bags import BagMessage, BagReader
+from unpose_core.io.bags import BagReader
 from unpose_core.io.errors import ImageError
 from unpose_core.io.messages import (
     depth_from_msg,
@@ -38,26 +39,26 @@ def iter_bag_frames(bag_path: Path | str, topics: FrameTopics | None = None, *,
         names = dict(zip(STREAMS, chosen.as_tuple(), strict=True))
         bag.require_topics([names[s] for s in streams])
         stream_of = {names[s]: s for s in streams}
-        sync: StampSynchronizer[BagMessage] = StampSynchronizer(streams, tolerance_ns)
+        # Queue decoded messages: each one is deserialized once, for its stamp and its pixels.
+        sync: StampSynchronizer[Any] = StampSynchronizer(streams, tolerance_ns)
         if stats is not None:
             sync.stats = stats
         for message in bag.messages(list(stream_of)):
             msg = bag.deserialize(message)
-            for group in sync.push(stream_of[message.topic], stamp_to_ns(msg.header.stamp), message):  # type: ignore[attr-defined]
+            for group in sync.push(stream_of[message.topic], stamp_to_ns(msg.header.stamp), msg):  # type: ignore[attr-defined]
                 try:
-                    yield _decode_group(bag, group.stamp_ns, group.items, str(bag.path))
+                    yield _decode_group(group.stamp_ns, group.items, str(bag.path))
                 except ImageError as err:
                     log.warning("dropping frame at %d ns: %s", group.stamp_ns, err)
                     sync.stats.dropped[("frame", "undecodable")] += 1
         sync.flush()
 
 
-def _decode_group(bag: BagReader, stamp_ns: int, items: dict[str, BagMessage], source: str) -> RgbdFrame:
-    color = bag.deserialize(items["color"])
-    info = bag.deserialize(items["camera_info"])
+def _decode_group(stamp_ns: int, items: dict[str, Any], source: str) -> RgbdFrame:
+    color, info = items["color"], items["camera_info"]
     rgb = rgb_from_msg(color)
-    depth = depth_from_msg(bag.deserialize(items["depth"]))
-    labels = labels_from_msg(bag.deserialize(items["mask"])) if "mask" in items else None
+    depth = depth_from_msg(items["depth"])
+    labels = labels_from_msg(items["mask"]) if "mask" in items else None
     intrinsics = intrinsics_from_camera_info(info)
     for name, img in (("depth", depth), ("mask", labels)):
         if img is not None and img.shape[:2] != rgb.shape[:2]:
