@@ -50,5 +50,8 @@ MethodFactory = Callable[[int], PoseMethod]
 def method_registry() -> dict[str, MethodFactory]:
     """Name -> factory of every available method (imports are lazy so heavy methods cost nothing here)."""
     from unpose_core.eval.baseline import ObservedPointsBaseline  # noqa: PLC0415
+    from unpose_core.eval.unpose_method import factories  # noqa: PLC0415
 
-    return {"baseline": lambda seed: ObservedPointsBaseline(seed=seed)}
+    registry: dict[str, MethodFactory] = {"baseline": lambda seed: ObservedPointsBaseline(seed=seed)}
+    registry.update(factories())  # type: ignore[arg-type]
+    return registry

@@ -1,0 +1,178 @@
+"""Per-object tracker: predict, refine, check health, re-register on failure.
+
+Health signals (the paper's relocalization triggers): (a) the share of observed object pixels the
+model explains at the estimate (render-and-compare inliers; the backend's frame-to-keyframe matches
+can replace it), (b) the geometric discrepancy between the observed cloud and the posed model. A
+frame failing either goes to global registration, seeded with the prediction and the last good pose.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from unpose_core.tracking.errors import TrackingError
+from unpose_core.tracking.icp import IcpConfig, ModelIcp
+from unpose_core.tracking.observation import ObjectObservation, observe
+from unpose_core.tracking.refine import IcpRefiner, PoseRefiner, RenderRefineConfig, RenderRefiner
+from unpose_core.tracking.registration import Registrar, RegistrationConfig
+from unpose_core.tracking.scoring import score_poses
+from unpose_core.tracking.types import ObjectModel, TrackingState, TrackResult
+
+if TYPE_CHECKING:
+    import numpy.typing as npt
+
+    from unpose_core.gaussians.field import GaussianField
+    from unpose_core.interfaces import FloatArray, RgbdFrame
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracking thresholds and the refinement chain."""
+
+    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    icp: IcpConfig = field(default_factory=lambda: IcpConfig(distances=(0.05, 0.02), iterations=(10, 10)))
+    """Frame-to-frame ICP (the motion since the last frame is small)."""
+    render_refine: RenderRefineConfig | None = None
+    """Render-and-compare refinement after ICP (needs the field); None = ICP only."""
+    min_inlier_ratio: float = 0.45
+    """Health (a): below this share of explained object pixels the track is lost."""
+    max_discrepancy_fraction: float = 0.03
+    """Health (b): median observed-to-model distance above this fraction of the diameter = lost."""
+    min_registration_score: float = 0.3
+    """A registration scoring less is not trusted (state LOST)."""
+    min_pixels: int = 50
+    """Fewer masked pixels with depth: no estimate this frame."""
+    max_observed_points: int = 3000
+    """Observed cloud budget."""
+    velocity_damping: float = 0.7
+    """Share of the last inter-frame motion the prediction repeats (1 = constant velocity)."""
+    seed: int = 0
+
+    def setup(self, model: ObjectModel, gaussian_field: GaussianField | None = None) -> Tracker:
+        """Build a tracker for ``model`` (and its field, for render-and-compare)."""
+        return Tracker(self, model, gaussian_field)
+
+
+def _scaled_motion(V: FloatArray, s: float) -> FloatArray:
+    """``V^s`` for a rigid motion, by scaling its rotation angle and translation."""
+    from scipy.spatial.transform import Rotation  # noqa: PLC0415
+
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(V[:3, :3]).as_rotvec() * s).as_matrix()
+    out[:3, 3] = V[:3, 3] * s
+    return out
+
+
+class Tracker:
+    """Tracks one object; feed it frames in time order."""
+
+    def __init__(self, cfg: TrackerConfig, model: ObjectModel, gaussian_field: GaussianField | None = None) -> None:
+        """Start uninitialised (the first frame registers)."""
+        self.cfg = cfg
+        self.state = TrackingState.UNINITIALIZED
+        self.T_camera_object: FloatArray | None = None
+        self._T_prev: FloatArray | None = None
+        self.frames = 0
+        self.registrations = 0
+        self.set_model(model, gaussian_field)
+
+    def set_model(self, model: ObjectModel, gaussian_field: GaussianField | None = None) -> None:
+        """Use a new model version (after mapping); the pose state is kept."""
+        if len(model.points) < 10:
+            msg = f"model has only {len(model.points)} points"
+            raise TrackingError(msg)
+        self.model = model
+        self.registrar = Registrar(model, self.cfg.registration)
+        self.icp = ModelIcp(model, self.cfg.icp)
+        self.refiners: list[PoseRefiner] = [IcpRefiner(self.icp)]
+        if self.cfg.render_refine is not None and gaussian_field is not None:
+            self.refiners.append(RenderRefiner(gaussian_field, self.cfg.render_refine))
+
+    def reset(self, T_camera_object: FloatArray | None = None) -> None:
+        """Forget the motion; with a pose (e.g. from relocalization) continue tracking from it."""
+        self._T_prev = None
+        self.T_camera_object = None if T_camera_object is None else np.asarray(T_camera_object, np.float64)
+        self.state = TrackingState.UNINITIALIZED if T_camera_object is None else TrackingState.OK
+
+    def predict(self) -> FloatArray | None:
+        """Damped constant-velocity prediction of the next pose (camera frame)."""
+        if self.T_camera_object is None:
+            return None
+        if self._T_prev is None:
+            return self.T_camera_object
+        V = self.T_camera_object @ np.linalg.inv(self._T_prev)
+        return _scaled_motion(V, self.cfg.velocity_damping) @ self.T_camera_object
+
+    def health(self, obs: ObjectObservation, T: FloatArray) -> tuple[float, float, float]:
+        """(score, inlier ratio, discrepancy in metres) of ``T`` in ``obs``."""
+        s = score_poses(self.model, T[None], obs, fine=True, cfg=self.cfg.registration.scoring)
+        return float(s.score[0]), float(s.inlier_ratio[0]), self.icp.discrepancy(obs.points, T)
+
+    def _healthy(self, inliers: float, discrepancy: float) -> bool:
+        return (inliers >= self.cfg.min_inlier_ratio
+                and discrepancy <= self.cfg.max_discrepancy_fraction * max(self.model.diameter, 1e-3))
+
+    def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> TrackResult:
+        """Estimate the object's pose in ``frame`` given its instance ``mask``."""
+        t0 = time.perf_counter()
+        self.frames += 1
+        try:
+            obs = observe(frame, mask, min_pixels=self.cfg.min_pixels, max_points=self.cfg.max_observed_points,
+                          seed=self.cfg.seed + self.frames)
+        except TrackingError as err:
+            # Not visible enough: keep the last pose, say so; the motion model restarts.
+            if self.state == TrackingState.OK:
+                self.state = TrackingState.LOST
+            self._T_prev = None
+            return TrackResult(self.T_camera_object, self.state, 0.0, 0.0, float("inf"),
+                               seconds=time.perf_counter() - t0, reason=str(err))
+        pred = self.predict()
+        if pred is not None and self.state == TrackingState.OK:
+            T = pred
+            for refiner in self.refiners:
+                T = refiner.refine(frame, np.asarray(mask, bool), obs, T)
+            score, inliers, disc = self.health(obs, T)
+            if self._healthy(inliers, disc):
+                return self._accept(T, score, inliers, disc, registered=False, t0=t0)
+            log.debug("track check failed (inliers %.2f, discrepancy %.1f mm): re-registering", inliers, disc * 1e3)
+        return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0)
+
+    def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> TrackResult:
+        """Global registration regardless of the state (first frame, or a forced relocalization)."""
+        t0 = time.perf_counter()
+        obs = observe(frame, mask, min_pixels=self.cfg.min_pixels, max_points=self.cfg.max_observed_points,
+                      seed=self.cfg.seed)
+        return self._register(obs, [], t0)
+
+    def _register(self, obs: ObjectObservation, guesses: list[FloatArray], t0: float) -> TrackResult:
+        self.registrations += 1
+        self.state = TrackingState.RELOCALIZING if self.state != TrackingState.UNINITIALIZED else self.state
+        reg = self.registrar.register(obs, guesses)
+        disc = self.icp.discrepancy(obs.points, reg.T_camera_object)
+        if reg.score >= self.cfg.min_registration_score and self._healthy(reg.inlier_ratio, disc):
+            self._T_prev = None  # a jump: no velocity across it
+            return self._accept(reg.T_camera_object, reg.score, reg.inlier_ratio, disc, registered=True, t0=t0)
+        self.state = TrackingState.LOST
+        self._T_prev = None
+        # The best guess still goes out (a benchmark scores it; a grasp planner must check the state).
+        self.T_camera_object = reg.T_camera_object
+        return TrackResult(reg.T_camera_object, TrackingState.LOST, reg.score, reg.inlier_ratio, disc, registered=True,
+                           seconds=time.perf_counter() - t0,
+                           reason=f"registration score {reg.score:.2f}, inliers {reg.inlier_ratio:.2f}, "
+                                  f"discrepancy {disc * 1e3:.1f} mm")
+
+    def _accept(self, T: FloatArray, score: float, inliers: float, disc: float, *, registered: bool,  # noqa: PLR0913
+                t0: float) -> TrackResult:
+        if not registered:
+            self._T_prev = self.T_camera_object
+        self.T_camera_object = T
+        self.state = TrackingState.OK
+        return TrackResult(T, TrackingState.OK, score, inliers, disc, registered=registered,
+                           seconds=time.perf_counter() - t0)
