@@ -6,7 +6,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 # OpenMP threads that spin-wait starve each other on a 2-core machine (measured 20x slower mapping).
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: setup demo test test-slow sample-bag synthetic bench bench-lmo bench-synthetic clean
+.PHONY: setup demo test test-slow sample-bag synthetic bench bench-lmo bench-synthetic bench-unpose clean
 
 setup:
 	@./scripts/bootstrap.sh
@@ -28,6 +28,8 @@ sample-bag: setup
 
 # Benchmarks (need ../shared/data). Results: out/<name>/results.{json,md}, curves.png, overlays.
 METHOD ?= baseline
+TEST_STRIDE ?= 1
+SETTINGS ?= known estimated
 YCBV := $(SHARED)/ycbv_models
 SYN_OBJECTS := 003_cracker_box 004_sugar_box 025_mug 035_power_drill 021_bleach_cleanser
 
@@ -38,14 +40,20 @@ synthetic: setup
 
 bench-lmo: setup
 	$(VENV)/bin/unpose bench --method $(METHOD) --dataset $(SHARED)/lmo_scene2 --objects 1 10 11 \
-	    --views 1 8 16 --out out/bench_lmo_$(METHOD)
+	    --views 1 8 16 --settings $(SETTINGS) --test-stride $(TEST_STRIDE) --out out/bench_lmo_$(METHOD)
 
 bench-synthetic: setup
 	test -d out/syn_ycbv || $(MAKE) synthetic
 	$(VENV)/bin/unpose bench --method $(METHOD) --dataset out/syn_ycbv --objects 2 3 12 14 15 \
-	    --views 1 8 16 --out out/bench_syn_$(METHOD)
+	    --views 1 8 16 --settings $(SETTINGS) --test-stride $(TEST_STRIDE) --out out/bench_syn_$(METHOD)
 
 bench: bench-lmo bench-synthetic
+
+# The UnPose pipeline, the baseline and the ablations on every 4th LM-O / 2nd synthetic test frame.
+bench-unpose: setup
+	for m in unpose baseline; do $(MAKE) bench-lmo METHOD=$$m TEST_STRIDE=4 && $(MAKE) bench-synthetic METHOD=$$m TEST_STRIDE=2; done
+	for m in unpose-no-prior unpose-no-uncertainty; do $(MAKE) bench-lmo METHOD=$$m TEST_STRIDE=4 SETTINGS=known && \
+	    $(MAKE) bench-synthetic METHOD=$$m TEST_STRIDE=2 SETTINGS=known; done
 
 clean:
 	rm -rf build $(VENV)

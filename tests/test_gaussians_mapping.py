@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 import torch
-from test_gaussians_field import INTR, look_at, sphere_view
+from test_gaussians_field import INTR, RADIUS, look_at, sphere_view
 
 from unpose_core.gaussians import (
     GaussianField,
@@ -193,3 +193,24 @@ def test_mapping_a_ycbv_object_from_sixteen_views(tmp_path: Path) -> None:
         pytest.skip("shared YCB-V models not found")
     assert main(["--out", str(tmp_path), "--skip-render", "--objects", "003_cracker_box", "--views", "16"]) == 0
     assert (tmp_path / "bench_field.json").is_file()
+
+
+def test_carving_removes_only_gaussians_a_real_view_sees_through() -> None:
+    mapper = MappingConfig(init_budget=3000).setup()
+    kf = keyframe(0.0, 20.0)
+    kf_id = mapper.add_keyframe(kf)
+    n_surface = mapper.field.num
+    # A wrong guess hanging 3 cm in front of the observed sphere (towards the camera), and one
+    # 3 cm behind it (hidden: could be the far side, must stay).
+    cam = kf.T_object_camera[:3, 3]
+    towards = cam / np.linalg.norm(cam)
+    near_surface = towards * RADIUS  # the sphere is centred at the object origin
+    pts = np.stack([near_surface + towards * 0.03, near_surface - towards * 0.03])
+    mapper.field.append(GaussianField.from_points(pts, np.full((2, 3), 0.5), np.full(2, 0.002), 0.9))
+    mapper._adam.append_rows(2)  # noqa: SLF001 - the mapper's optimiser must follow the rows
+    removed = mapper.carve(kf_id, tolerance_m=0.005)
+    assert removed >= 1
+    assert mapper.field.num >= n_surface  # the surface itself and the hidden point survive
+    means = mapper.field.activated().means.detach().numpy()
+    assert not np.any(np.linalg.norm(means - pts[0], axis=1) < 1e-6)
+    assert np.any(np.linalg.norm(means - pts[1], axis=1) < 1e-6)

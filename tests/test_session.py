@@ -54,6 +54,7 @@ def test_session_saves_and_resumes(session: ObjectSession, tmp_path: Path) -> No
     session.save(tmp_path / "obj1")
     resumed = ObjectSession.load(tmp_path / "obj1")
     assert resumed.field.num == session.field.num
+    assert len(resumed.real_keyframes) == len(session.real_keyframes)  # keyframe images restored too
     assert resumed.tracker is not None and session.tracker is not None
     assert np.allclose(resumed.tracker.T_camera_object, session.tracker.T_camera_object)
     frame, mask, T = frame_at(60.0)

@@ -21,11 +21,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from unpose_core.errors import UnposeError
 from unpose_core.gaussians.field import GaussianField
 from unpose_core.gaussians.mapping import Keyframe, MappingConfig, Mapper
 from unpose_core.geometry.pointcloud import backproject
+from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.prior.alignment import AlignmentConfig, AlignmentResult, align_prior
 from unpose_core.prior.interface import PriorInput
 from unpose_core.tracking import ObjectModel, TrackerConfig, TrackingState, TrackResult
@@ -69,8 +71,16 @@ class SessionConfig:
     """``track`` adds a well-tracked frame as a keyframe when it shows a new side of the object."""
     keyframe_min_angle_deg: float = 30.0
     """A new side: its viewing direction is this far from every real keyframe's."""
+    keyframe_measured_share: float = 0.7
+    """... or when less than this share of the observed surface lies on measured model points."""
     keyframe_min_score: float = 0.5
     """Only frames tracked at least this well become keyframes."""
+    carve_tolerance_m: float = 0.005
+    """Gaussians this far in front of a real keyframe's depth are removed (0 = no carving)."""
+    prior_point_weight: float = 0.05
+    """ICP weight of model points no real keyframe measured (the prior's guesses)."""
+    measured_tolerance_m: float = 0.005
+    """A model point within this of a real keyframe's depth counts as measured."""
     model_min_opacity: float = 0.5
     """Gaussians at least this opaque make the tracking model's points."""
     model_max_points: int = 6000
@@ -194,6 +204,7 @@ class ObjectSession:
         self.version = 0
         self._model: ObjectModel | None = None
         self._model_version = -1
+        self._model_tree: tuple[int, cKDTree] | None = None
         self.real_keyframes: dict[int, FloatArray] = {}
         """Mapper keyframe id -> T_object_camera of the real keyframes."""
 
@@ -215,11 +226,37 @@ class ObjectSession:
     def model(self) -> ObjectModel:
         """Surface points of the current field (rebuilt after mapping)."""
         if self._model is None or self._model_version != self.version:
-            self._model = ObjectModel.from_field(self.field, version=self.version,
-                                                 min_opacity=self.cfg.model_min_opacity,
-                                                 max_points=self.cfg.model_max_points)
+            model = ObjectModel.from_field(self.field, version=self.version,
+                                           min_opacity=self.cfg.model_min_opacity,
+                                           max_points=self.cfg.model_max_points)
+            self._model = replace(model, weights=self.point_weights(model.points))
             self._model_version = self.version
         return self._model
+
+    def point_weights(self, points: FloatArray) -> FloatArray:
+        """1 for model points some real keyframe measured (within tolerance), ``prior_point_weight`` else.
+
+        Tracking then leans on measured surface and only falls back on the prior's guesses where
+        nothing measured is in view, which keeps a wrong guess from dragging the pose.
+        """
+        w = np.full(len(points), self.cfg.prior_point_weight)
+        if self.mapper is None:
+            return w
+        for kf_id in self.real_keyframes:
+            kf = self.mapper.keyframe(kf_id)
+            T_co = np.linalg.inv(kf.T_object_camera)
+            X = points @ T_co[:3, :3].T + T_co[:3, 3]
+            z = X[:, 2]
+            ok = z > 1e-3
+            u = np.zeros(len(z), np.int64)
+            v = np.zeros(len(z), np.int64)
+            u[ok] = np.rint(X[ok, 0] * kf.intrinsics.fx / z[ok] + kf.intrinsics.cx)
+            v[ok] = np.rint(X[ok, 1] * kf.intrinsics.fy / z[ok] + kf.intrinsics.cy)
+            ok &= (u >= 0) & (u < kf.intrinsics.width) & (v >= 0) & (v < kf.intrinsics.height)
+            d = np.zeros(len(z))
+            d[ok] = np.where(kf.mask[v[ok], u[ok]], kf.depth[v[ok], u[ok]], 0.0)
+            w[ok & (d > 0) & (np.abs(z - d) < self.cfg.measured_tolerance_m)] = 1.0
+        return w
 
     def _refresh_tracker(self) -> None:
         if self.tracker is None:
@@ -247,7 +284,9 @@ class ObjectSession:
         self.real_keyframes = {kf_id: init.real.T_object_camera}
         for vk in init.virtual:
             self.mapper.add_keyframe(vk)
+        self._carve()
         self.mapper.optimize(self.cfg.init_iterations)
+        self._carve()
         self.version += 1
         if self.model.points.shape[0] < 10:
             return InitReport(False, "the first view left an empty model", init.T_camera_object, len(init.virtual),
@@ -257,6 +296,14 @@ class ObjectSession:
         self.tracker.reset(init.T_camera_object)
         return InitReport(True, init.reason, init.T_camera_object, len(init.virtual), self.field.num,
                           init.seconds_prior, init.seconds_alignment, time.perf_counter() - t0)
+
+    def _carve(self) -> None:
+        """Free-space carving by every real keyframe (real depth overrules the prior's guesses)."""
+        if self.mapper is None or self.cfg.carve_tolerance_m <= 0:
+            return
+        removed = sum(self.mapper.carve(k, self.cfg.carve_tolerance_m) for k in self.real_keyframes)
+        if removed:
+            log.debug("free-space carving removed %d Gaussians", removed)
 
     def needs_keyframe(self, T_camera_object: FloatArray) -> bool:
         """True when the camera sees the object from a side no real keyframe has."""
@@ -274,8 +321,10 @@ class ObjectSession:
         kf = Keyframe(frame.color, clean_depth(frame.depth), np.asarray(mask).astype(bool), frame.intrinsics, T_oc)
         kf_id = self.mapper.add_keyframe(kf)
         self.real_keyframes[kf_id] = T_oc
+        self._carve()
         self.mapper.optimize(self.cfg.keyframe_iterations if iterations is None else iterations,
                              self.cfg.keyframe_window)
+        self._carve()
         self.version += 1
         self._refresh_tracker()
         return kf_id
@@ -305,16 +354,48 @@ class ObjectSession:
         result = self.tracker.track(frame, mask)
         auto = self.cfg.auto_keyframes if add_keyframes is None else add_keyframes
         if (auto and result.state == TrackingState.OK and result.T_camera_object is not None
-                and result.score >= self.cfg.keyframe_min_score and self.needs_keyframe(result.T_camera_object)):
+                and result.score >= self.cfg.keyframe_min_score
+                and (self.needs_keyframe(result.T_camera_object)
+                     or self.measured_share(frame, mask, result.T_camera_object) < self.cfg.keyframe_measured_share)):
             self.add_keyframe(frame, mask, result.T_camera_object)
         return result
 
+    def measured_share(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray,
+                       max_points: int = 1000) -> float:
+        """Share of the observed surface that lies on model points a real keyframe measured.
+
+        It falls as the camera turns towards sides only the prior has guessed: the cue for a new
+        keyframe (the paper's "correspondences to the closest keyframe drop").
+        """
+        pts, _ = backproject(clean_depth(frame.depth), frame.intrinsics, np.asarray(mask).astype(bool))
+        if len(pts) == 0:
+            return 1.0
+        pts = pts[:: max(1, len(pts) // max_points)]
+        model = self.model
+        if model.weights is None:
+            return 1.0
+        if self._model_tree is None or self._model_tree[0] != self._model_version:
+            self._model_tree = (self._model_version, cKDTree(model.points))
+        T_oc = np.linalg.inv(T_camera_object)
+        d, j = self._model_tree[1].query(pts @ T_oc[:3, :3].T + T_oc[:3, 3])
+        return float(np.mean((d < self.cfg.measured_tolerance_m) & (model.weights[j] >= 1.0)))
+
     # --- persistence -----------------------------------------------------------------------------
     def save(self, directory: Path | str) -> None:
-        """Write the field and the pose state so a restarted process resumes tracking."""
+        """Write the field, the real keyframes and the pose state so a restarted process resumes."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
         self.field.save(d / "field.npz")
+        assert self.mapper is not None
+        for kf_id in self.real_keyframes:
+            path = d / f"keyframe_{kf_id:04d}.npz"
+            if not path.exists():  # keyframe images never change; their poses live in session.json
+                kf = self.mapper.keyframe(kf_id)
+                i = kf.intrinsics
+                with path.with_suffix(".tmp").open("wb") as f:
+                    np.savez_compressed(f, color=kf.color, depth=kf.depth, mask=kf.mask,
+                                        camera=np.array([i.width, i.height, i.fx, i.fy, i.cx, i.cy]))
+                path.with_suffix(".tmp").replace(path)
         meta = {"format_version": SESSION_FILE_VERSION, "version": self.version,
                 "real_keyframes": {str(k): np.asarray(v).tolist() for k, v in self.real_keyframes.items()},
                 "T_camera_object": None if self.tracker is None or self.tracker.T_camera_object is None
@@ -338,9 +419,19 @@ class ObjectSession:
         cfg = cfg or SessionConfig()
         session = cls(replace(cfg, prior="none"))
         session.prior = None
-        session.mapper = cfg.mapping.setup(GaussianField.load(d / "field.npz", device=cfg.mapping.device))
+        mapper = cfg.mapping.setup(GaussianField.load(d / "field.npz", device=cfg.mapping.device))
+        session.mapper = mapper
         session.version = int(meta["version"])
-        session.real_keyframes = {int(k): np.asarray(v) for k, v in meta["real_keyframes"].items()}
+        for k, T in meta["real_keyframes"].items():
+            try:
+                with np.load(d / f"keyframe_{int(k):04d}.npz") as z:
+                    w, h, fx, fy, cx, cy = z["camera"].tolist()
+                    kf = Keyframe(z["color"], z["depth"], z["mask"].astype(bool),
+                                  CameraIntrinsics(int(w), int(h), fx, fy, cx, cy), np.asarray(T, np.float64))
+            except (OSError, KeyError, ValueError) as err:
+                log.warning("keyframe %s of %s not restored: %s", k, d, err)
+                continue
+            session.real_keyframes[mapper.add_keyframe(kf, densify=False)] = kf.T_object_camera
         session._refresh_tracker()  # noqa: SLF001
         assert session.tracker is not None
         T = meta.get("T_camera_object")

@@ -172,15 +172,18 @@ class Mapper:
         """Return the keyframe as it was added (with its latest pose)."""
         return self._get(keyframe_id).source
 
-    def add_keyframe(self, keyframe: Keyframe) -> int:
-        """Store a keyframe; initialise the field from it if empty, else densify from it. Returns its id."""
+    def add_keyframe(self, keyframe: Keyframe, *, densify: bool = True) -> int:
+        """Store a keyframe; initialise the field from it if empty, else densify from it. Returns its id.
+
+        ``densify=False`` only stores it (re-attaching the keyframes of a field restored from disk).
+        """
         prepared = self._prepare(keyframe)
         kf_id = self._next_id
         self._next_id += 1
         self._keyframes[kf_id] = prepared
         if self.field.num == 0:
             self._add_gaussians(keyframe, _usable(keyframe) & (keyframe.depth > 0), self.config.init_budget)
-        else:
+        elif densify:
             self.densify(kf_id)
         log.info("keyframe %d (%s) added, field has %d Gaussians", kf_id,
                  "virtual" if keyframe.is_virtual else "real", self.field.num)
@@ -259,6 +262,42 @@ class Mapper:
         if removed:
             self.field.keep(keep)
             self._adam.keep_rows(keep)
+        return removed
+
+    def carve(self, keyframe_id: int, tolerance_m: float = 0.005, radius_sigmas: float = 3.0) -> int:
+        """Remove Gaussians a real keyframe sees through: in front of its measured depth along the ray.
+
+        A real frame's depth is certain where the prior's guess is not: a prior surface hanging in
+        front of an observed surface (or in front of the background) is wrong, and the mapping loss
+        alone only fades it where it is silhouetted. Returns how many were removed.
+        """
+        kf = self._get(keyframe_id).source
+        if kf.is_virtual or kf.orthographic or self.field.num == 0:
+            return 0
+        with torch.no_grad():
+            g = self.field.activated()
+            means = g.means.detach().cpu().numpy().astype(np.float64)
+            radii = g.radii.detach().cpu().numpy().astype(np.float64).reshape(-1)
+        T_co = np.linalg.inv(kf.T_object_camera)
+        X = means @ T_co[:3, :3].T + T_co[:3, 3]
+        z = X[:, 2]
+        intr = kf.intrinsics
+        front = z > self.config.render.near
+        u = np.full(len(z), -1, dtype=np.int64)
+        v = np.full(len(z), -1, dtype=np.int64)
+        u[front] = np.rint(X[front, 0] * intr.fx / z[front] + intr.cx).astype(np.int64)
+        v[front] = np.rint(X[front, 1] * intr.fy / z[front] + intr.cy).astype(np.int64)
+        inside = front & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+        d = np.zeros(len(z))
+        d[inside] = kf.depth[v[inside], u[inside]]
+        seen_through = inside & (d > 0) & (z < d - np.maximum(tolerance_m, radius_sigmas * radii))
+        removed = int(seen_through.sum())
+        if removed:
+            keep = torch.as_tensor(~seen_through, device=self.field.device)
+            self.field.keep(keep)
+            self._adam.keep_rows(keep)
+            for prepared in self._keyframes.values():
+                prepared.pairs = None
         return removed
 
     def render_keyframe(self, keyframe_id: int) -> RenderOutput:

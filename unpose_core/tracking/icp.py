@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from scipy.spatial import cKDTree
+
 from unpose_core._open3d import o3d
 from unpose_core.interfaces import FloatArray
 from unpose_core.tracking.types import ObjectModel
@@ -29,6 +31,9 @@ class IcpConfig:
     """Iterations per stage."""
     robust_fraction: float = 0.5
     """Tukey kernel width as a fraction of each stage's distance."""
+    weighted: bool = True
+    """Use the model's per-point weights (our Gauss-Newton solver); False = Open3D's (unweighted, faster
+    for many short runs such as scoring hypotheses)."""
 
 
 class ModelIcp:
@@ -41,9 +46,13 @@ class ModelIcp:
         self.target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
         self.target.normals = o3d.utility.Vector3dVector(model.normals)
         self.diameter = max(model.diameter, 1e-3)
+        self.tree = cKDTree(model.points) if self.cfg.weighted else None
+        self.weights = np.ones(len(model.points)) if model.weights is None else np.asarray(model.weights, np.float64)
 
     def refine(self, points_camera: FloatArray, T_camera_object: FloatArray) -> tuple[FloatArray, float, float]:
         """Refined T_camera_object, fitness (share of observed points matched) and inlier RMSE."""
+        if self.cfg.weighted:
+            return self._refine_weighted(points_camera, T_camera_object)
         src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_camera))
         T_oc = np.linalg.inv(T_camera_object)
         fitness, rmse = 0.0, float("inf")
@@ -58,9 +67,54 @@ class ModelIcp:
             T_oc, fitness, rmse = T_new, float(res.fitness), float(res.inlier_rmse)
         return np.linalg.inv(T_oc), fitness, rmse
 
+    def _refine_weighted(self, Q: FloatArray, T_camera_object: FloatArray) -> tuple[FloatArray, float, float]:
+        """Point-to-plane Gauss-Newton with Tukey weights times the model's point weights."""
+        assert self.tree is not None
+        T_oc = np.linalg.inv(T_camera_object)
+        P, N = self.model.points, self.model.normals
+        fitness, rmse = 0.0, float("inf")
+        for frac, iters in zip(self.cfg.distances, self.cfg.iterations, strict=True):
+            dist = max(frac * self.diameter, self.cfg.min_distance_m)
+            c = self.cfg.robust_fraction * dist * 2.0
+            for _ in range(iters):
+                Y = Q @ T_oc[:3, :3].T + T_oc[:3, 3]
+                d, j = self.tree.query(Y, distance_upper_bound=dist)
+                ok = np.isfinite(d)
+                if ok.sum() < 6:
+                    break
+                y, p, n = Y[ok], P[j[ok]], N[j[ok]]
+                r = ((y - p) * n).sum(axis=1)
+                w = np.where(np.abs(r) < c, (1.0 - (r / c) ** 2) ** 2, 0.0) * self.weights[j[ok]]
+                J = np.concatenate([np.cross(y, n), n], axis=1)  # d r / d (omega, v), left increment
+                H = (J * w[:, None]).T @ J + 1e-9 * np.eye(6)
+                x = -np.linalg.solve(H, (J * w[:, None]).T @ r)
+                T_oc = _exp_se3(x) @ T_oc
+                fitness = float(ok.mean())
+                rmse = float(np.sqrt(np.mean(r ** 2)))
+                if np.linalg.norm(x[:3]) < 1e-5 and np.linalg.norm(x[3:]) < 1e-6:
+                    break
+        return np.linalg.inv(T_oc), fitness, rmse
+
     def discrepancy(self, points_camera: FloatArray, T_camera_object: FloatArray) -> float:
         """Median distance of the observed points to the posed model, metres (health signal b)."""
         src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_camera))
         src.transform(np.linalg.inv(T_camera_object))
         d = np.asarray(src.compute_point_cloud_distance(self.target))
         return float(np.median(d)) if len(d) else float("inf")
+
+
+def _exp_se3(x: FloatArray) -> FloatArray:
+    """4x4 of the twist ``(omega, v)`` (rotation first, as in the ICP Jacobian)."""
+    omega, v = x[:3], x[3:]
+    theta = float(np.linalg.norm(omega))
+    K = np.array([[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]])
+    if theta < 1e-10:
+        R, V = np.eye(3) + K, np.eye(3) + 0.5 * K
+    else:
+        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta ** 2
+        R = np.eye(3) + a * K + b * K @ K
+        V = np.eye(3) + b * K + (theta - np.sin(theta)) / theta ** 3 * K @ K
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = V @ v
+    return T

@@ -38,7 +38,8 @@ class RegistrationConfig:
     """1 = 42 viewpoints, 2 = 162."""
     in_plane: int = 6
     """In-plane rotations per viewpoint."""
-    quick_icp: IcpConfig = field(default_factory=lambda: IcpConfig(distances=(0.15, 0.06), iterations=(6, 6)))
+    quick_icp: IcpConfig = field(default_factory=lambda: IcpConfig(distances=(0.15, 0.06), iterations=(6, 6),
+                                                                     weighted=False))
     """Short ICP run on every hypothesis before scoring (a 15-30 deg start converges; scoring the raw
     hypotheses would rank the right basin below lucky near-misses)."""
     quick_icp_points: int = 400

@@ -37,6 +37,9 @@ class ObjectModel:
     """(N, 3) RGB."""
     version: int = 0
     """Version of the field it was taken from (bumped by mapping)."""
+    weights: FloatArray | None = None
+    """(N,) trust in each point for ICP, in (0, 1]: 1 where a real frame measured the surface, less
+    where only the prior guessed it; None = all 1."""
 
     @property
     def center(self) -> FloatArray:
