@@ -49,11 +49,11 @@ bench-synthetic: setup
 
 bench: bench-lmo bench-synthetic
 
-# The UnPose pipeline, the baseline and the ablations on every 4th LM-O / 2nd synthetic test frame.
+# The UnPose pipeline, the baseline and the ablations on every 6th LM-O / 3rd synthetic test frame.
 bench-unpose: setup
-	for m in unpose baseline; do $(MAKE) bench-lmo METHOD=$$m TEST_STRIDE=4 && $(MAKE) bench-synthetic METHOD=$$m TEST_STRIDE=2; done
-	for m in unpose-no-prior unpose-no-uncertainty; do $(MAKE) bench-lmo METHOD=$$m TEST_STRIDE=4 SETTINGS=known && \
-	    $(MAKE) bench-synthetic METHOD=$$m TEST_STRIDE=2 SETTINGS=known; done
+	for m in unpose baseline; do $(MAKE) bench-lmo METHOD=$$m TEST_STRIDE=6 && $(MAKE) bench-synthetic METHOD=$$m TEST_STRIDE=3; done
+	for m in unpose-no-prior unpose-no-uncertainty unpose-no-ba; do $(MAKE) bench-lmo METHOD=$$m TEST_STRIDE=6 SETTINGS=known && \
+	    $(MAKE) bench-synthetic METHOD=$$m TEST_STRIDE=3 SETTINGS=known; done
 
 clean:
 	rm -rf build $(VENV)

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
+from unpose_core.backend import Backend, BackendConfig, BackendError, View
 from unpose_core.errors import UnposeError
 from unpose_core.gaussians.field import GaussianField
 from unpose_core.gaussians.mapping import Keyframe, MappingConfig, Mapper
@@ -61,6 +62,10 @@ class SessionConfig:
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
     mapping: MappingConfig = field(default_factory=lambda: MappingConfig(init_budget=12_000, densify_budget=4_000))
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    use_backend: bool = True
+    """Pose graph over the keyframes (prior views fixed) and relocalization from keyframe matches;
+    False = the paper's "without bundle adjustment" ablation."""
+    backend: BackendConfig = field(default_factory=BackendConfig)
     init_iterations: int = 40
     """Mapping steps after the first view and its prior views."""
     keyframe_iterations: int = 20
@@ -201,6 +206,8 @@ class ObjectSession:
         self.prior = prior if prior is not None else make_prior(cfg)
         self.mapper: Mapper | None = None
         self.tracker: Tracker | None = None
+        self.backend: Backend | None = None
+        self.relocalizations = 0
         self.version = 0
         self._model: ObjectModel | None = None
         self._model_version = -1
@@ -282,8 +289,11 @@ class ObjectSession:
         self.mapper = replace(self.cfg.mapping, seed=self.cfg.seed).setup()
         kf_id = self.mapper.add_keyframe(init.real)
         self.real_keyframes = {kf_id: init.real.T_object_camera}
-        for vk in init.virtual:
-            self.mapper.add_keyframe(vk)
+        virtual_ids = [self.mapper.add_keyframe(vk) for vk in init.virtual]
+        if self.cfg.use_backend:
+            self.backend = self.cfg.backend.setup()
+            self.backend.add_virtual_keyframes(init.virtual, virtual_ids)
+            self.backend.add_keyframe(init.real, keyframe_id=kf_id)  # the first real keyframe anchors
         self._carve()
         self.mapper.optimize(self.cfg.init_iterations)
         self._carve()
@@ -296,6 +306,22 @@ class ObjectSession:
         self.tracker.reset(init.T_camera_object)
         return InitReport(True, init.reason, init.T_camera_object, len(init.virtual), self.field.num,
                           init.seconds_prior, init.seconds_alignment, time.perf_counter() - t0)
+
+    def _optimize_pose_graph(self, kf: Keyframe, kf_id: int) -> None:
+        """Add the keyframe to the pose graph, optimise, and hand refined real poses to mapping."""
+        if self.backend is None:
+            return
+        try:
+            self.backend.add_keyframe(kf, keyframe_id=kf_id)
+            result = self.backend.optimize()
+        except BackendError as err:
+            log.warning("pose graph not updated: %s", err)
+            return
+        refined = {k: T for k, T in result.poses.items() if k in self.real_keyframes and k not in result.fixed}
+        if refined and np.isfinite(result.final_error):
+            self.update_keyframe_poses(refined)
+            log.debug("pose graph: %d keyframes refined, error %.3g -> %.3g in %.2f s", len(refined),
+                      result.initial_error, result.final_error, result.seconds)
 
     def _carve(self) -> None:
         """Free-space carving by every real keyframe (real depth overrules the prior's guesses)."""
@@ -321,6 +347,7 @@ class ObjectSession:
         kf = Keyframe(frame.color, clean_depth(frame.depth), np.asarray(mask).astype(bool), frame.intrinsics, T_oc)
         kf_id = self.mapper.add_keyframe(kf)
         self.real_keyframes[kf_id] = T_oc
+        self._optimize_pose_graph(kf, kf_id)
         self._carve()
         self.mapper.optimize(self.cfg.keyframe_iterations if iterations is None else iterations,
                              self.cfg.keyframe_window)
@@ -352,6 +379,8 @@ class ObjectSession:
             msg = "initialize() must run before track()"
             raise SessionError(msg)
         result = self.tracker.track(frame, mask)
+        if result.state != TrackingState.OK and result.T_camera_object is not None:
+            result = self._relocalize(frame, mask, result)
         auto = self.cfg.auto_keyframes if add_keyframes is None else add_keyframes
         if (auto and result.state == TrackingState.OK and result.T_camera_object is not None
                 and result.score >= self.cfg.keyframe_min_score
@@ -359,6 +388,21 @@ class ObjectSession:
                      or self.measured_share(frame, mask, result.T_camera_object) < self.cfg.keyframe_measured_share)):
             self.add_keyframe(frame, mask, result.T_camera_object)
         return result
+
+    def _relocalize(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], failed: TrackResult) -> TrackResult:
+        """Registration failed: try the pose from keyframe matches (the backend), refined and checked."""
+        if self.backend is None or self.tracker is None:
+            return failed
+        try:
+            loc = self.backend.relocalize(View.from_rgbd(frame, mask))
+        except BackendError:
+            return failed
+        if loc is None:
+            return failed
+        self.relocalizations += 1
+        self.tracker.reset(loc.T_camera_object)
+        retried = self.tracker.track(frame, mask)
+        return retried if retried.state == TrackingState.OK else failed
 
     def measured_share(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray,
                        max_points: int = 1000) -> float:
@@ -431,7 +475,14 @@ class ObjectSession:
             except (OSError, KeyError, ValueError) as err:
                 log.warning("keyframe %s of %s not restored: %s", k, d, err)
                 continue
-            session.real_keyframes[mapper.add_keyframe(kf, densify=False)] = kf.T_object_camera
+            kf_id = mapper.add_keyframe(kf, densify=False)
+            session.real_keyframes[kf_id] = kf.T_object_camera
+            if cfg.use_backend:  # the prior views are gone; the real keyframes still relocalize
+                session.backend = session.backend or cfg.backend.setup()
+                try:
+                    session.backend.add_keyframe(kf, keyframe_id=kf_id)
+                except BackendError as err:
+                    log.warning("keyframe %d not in the restored pose graph: %s", kf_id, err)
         session._refresh_tracker()  # noqa: SLF001
         assert session.tracker is not None
         T = meta.get("T_camera_object")

@@ -94,8 +94,10 @@ def factories() -> dict[str, object]:
     base = UnposeMethodConfig()
     no_unc = replace(base, session=replace(base.session, use_uncertainty=False))
     no_prior = replace(base, session=replace(base.session, prior="none"))
+    no_ba = replace(base, session=replace(base.session, use_backend=False))
     return {
         "unpose": lambda seed: UnposeMethod("unpose", seed, base),
         "unpose-no-uncertainty": lambda seed: UnposeMethod("unpose-no-uncertainty", seed, no_unc),
         "unpose-no-prior": lambda seed: UnposeMethod("unpose-no-prior", seed, no_prior),
+        "unpose-no-ba": lambda seed: UnposeMethod("unpose-no-ba", seed, no_ba),
     }

@@ -1,0 +1,61 @@
+"""Backend retrieval and loop closure on an orbit that returns to its start."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from unpose_core.backend import BackendConfig, BowIndex, RetrievalConfig, SiftMatcher, View, Vocabulary
+from unpose_core.backend.rigid import pose_error
+from unpose_core.backend.synthetic import orbit_keyframes, perturb_pose, render_real, textured_box, with_pose
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return textured_box(seed=4)
+
+
+def test_vocabulary_and_tfidf_retrieval_rank_the_revisited_view_first(mesh) -> None:
+    matcher = SiftMatcher()
+    kfs = orbit_keyframes(mesh, 8)
+    feats = [matcher.extract(View.from_keyframe(k)) for k in kfs]
+    index = BowIndex(RetrievalConfig(vocabulary_size=128))
+    for i, f in enumerate(feats):
+        index.add(i, f.descriptors)
+    assert index.vocabulary is not None
+    assert index.vocabulary.size == 128
+    for i in (0, 3, 6):
+        query = matcher.extract(View.from_keyframe(render_real(mesh, perturb_pose(kfs[i].T_object_camera, 0.01, 3.0,
+                                                                                   np.random.default_rng(i)))))
+        ranked = index.query(query.descriptors, 3)
+        assert ranked[0][0] == i
+        assert ranked[0][1] > ranked[1][1]
+    assert index.query(feats[0].descriptors, 2, exclude={0})[0][0] != 0
+    # a fixed vocabulary is never retrained
+    fixed = BowIndex(vocabulary=Vocabulary.train(feats[0].descriptors, 16, seed=0))
+    fixed.add(0, feats[1].descriptors)
+    assert fixed.vocabulary is not None
+    assert fixed.vocabulary.size == 16
+
+
+def test_loop_closure_finds_the_closing_edge_and_corrects_drift(mesh) -> None:
+    rng = np.random.default_rng(0)
+    n, turns = 24, 1.2  # 18 deg apart; keyframe 20 is back at keyframe 0's viewpoint
+    backend = BackendConfig().setup()
+    gt, order, drift = {}, [], np.eye(4)
+    for kf in orbit_keyframes(mesh, n, turns=turns):
+        drift = perturb_pose(np.eye(4), 0.0015, 0.4, rng) @ drift
+        update = backend.add_keyframe(with_pose(kf, drift @ kf.T_object_camera),
+                                      odometry_to=order[-1:])
+        gt[update.keyframe_id] = kf.T_object_camera
+        order.append(update.keyframe_id)
+    loops = [e for e in backend.graph.edges if e.kind == "loop"]
+    assert any({e.i, e.j} == {order[20], order[0]} for e in loops)
+    for e in loops:  # every verified loop is geometrically right
+        dt, dr = pose_error(e.T_i_j, np.linalg.inv(gt[e.i]) @ gt[e.j])
+        assert dt < 0.01
+        assert dr < 2.0
+    before = np.mean([pose_error(backend.poses[i], gt[i])[0] for i in order[1:]])
+    result = backend.optimize()
+    after = np.mean([pose_error(result.poses[i], gt[i])[0] for i in order[1:]])
+    assert after < 0.5 * before

@@ -1,0 +1,54 @@
+"""Global consistency of one object's keyframes: matching, keyframe policy, retrieval, pose graph
+(GTSAM), relocalization. Entry point: :class:`BackendConfig` ``.setup()`` -> :class:`Backend`."""
+
+from __future__ import annotations
+
+from unpose_core.backend.errors import BackendError
+from unpose_core.backend.keyframes import KeyframeConfig, KeyframeDatabase, KeyframeDecision, KeyframeEntry
+from unpose_core.backend.matching import (
+    Correspondences,
+    Features,
+    Matcher,
+    PixelMatches,
+    SiftConfig,
+    SiftMatcher,
+    VerifyConfig,
+    correspond,
+)
+from unpose_core.backend.pose_graph import Edge, PoseGraph, PoseGraphConfig, PoseGraphResult
+from unpose_core.backend.relocalization import RelocalizationConfig, RelocalizationResult, relocalize
+from unpose_core.backend.retrieval import BowIndex, RetrievalConfig, Vocabulary
+from unpose_core.backend.system import Backend, BackendConfig, KeyframeUpdate, LoopConfig
+from unpose_core.backend.views import KeyframeLike, View
+
+__all__ = [
+    "Backend",
+    "BackendConfig",
+    "BackendError",
+    "BowIndex",
+    "Correspondences",
+    "Edge",
+    "Features",
+    "KeyframeConfig",
+    "KeyframeDatabase",
+    "KeyframeDecision",
+    "KeyframeEntry",
+    "KeyframeLike",
+    "KeyframeUpdate",
+    "LoopConfig",
+    "Matcher",
+    "PixelMatches",
+    "PoseGraph",
+    "PoseGraphConfig",
+    "PoseGraphResult",
+    "RelocalizationConfig",
+    "RelocalizationResult",
+    "RetrievalConfig",
+    "SiftConfig",
+    "SiftMatcher",
+    "VerifyConfig",
+    "View",
+    "Vocabulary",
+    "correspond",
+    "relocalize",
+]

@@ -1,0 +1,219 @@
+"""The backend of one object: keyframe decision, keyframe insertion with odometry and loop edges,
+pose-graph optimisation and relocalization, behind one class.
+
+Typical use from a tracking session::
+
+    backend = BackendConfig().setup()
+    backend.add_virtual_keyframes(alignment.keyframes)          # fixed prior views
+    decision = backend.should_add(View.from_rgbd(frame, mask), T_object_camera_estimate)
+    if decision.add:
+        update = backend.add_keyframe(keyframe, decision, keyframe_id=mapper_id)
+        result = backend.optimize()
+        mapper.update_keyframe_poses(result.poses)
+    ...
+    reloc = backend.relocalize(View.from_rgbd(frame, mask))     # on tracking failure
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from unpose_core.backend.errors import BackendError
+from unpose_core.backend.keyframes import KeyframeConfig, KeyframeDatabase, KeyframeDecision
+from unpose_core.backend.matching import Matcher, SiftConfig, SiftMatcher, VerifyConfig
+from unpose_core.backend.pose_graph import Edge, PoseGraph, PoseGraphConfig, PoseGraphResult
+from unpose_core.backend.relocalization import RelocalizationConfig, RelocalizationResult, relocalize
+from unpose_core.backend.retrieval import RetrievalConfig
+from unpose_core.backend.rigid import pose_error
+from unpose_core.backend.views import KeyframeLike, View
+
+if TYPE_CHECKING:
+    from collections.abc import Iterable, Sequence
+
+    from unpose_core.interfaces import FloatArray
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop closure by retrieval and geometric verification."""
+
+    top_k: int = 3
+    """Retrieved candidates verified per new keyframe."""
+    exclude_recent: int = 3
+    """Never close a loop to the last few real keyframes (they are odometry neighbours)."""
+    min_inliers: int = 20
+    """Verified matches needed for a loop edge."""
+    min_score: float = 0.0
+    """Retrieval score below which a candidate is not verified."""
+    max_rotation_deg: float = 45.0
+    """Reject a loop whose relative rotation disagrees with the current estimate by more (gross
+    outliers from repeated texture; drift over one object orbit stays well below)."""
+    max_translation_m: float = 0.15
+    """Same for the relative translation."""
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Everything the backend of one object needs."""
+
+    sift: SiftConfig = field(default_factory=SiftConfig)
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    loops: LoopConfig = field(default_factory=LoopConfig)
+    graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    relocalization: RelocalizationConfig = field(default_factory=RelocalizationConfig)
+    neighbours: int = 2
+    """Odometry edges of a new keyframe: to this many keyframes closest in viewing direction."""
+    fix_first_real: bool = True
+    """Hold the first real keyframe fixed (it defines the object frame); prior views are always fixed."""
+
+    def setup(self, matcher: Matcher | None = None) -> Backend:
+        """Build the backend (default matcher: SIFT with ``sift``)."""
+        return Backend(self, matcher)
+
+
+@dataclass(frozen=True)
+class KeyframeUpdate:
+    """What :meth:`Backend.add_keyframe` did."""
+
+    keyframe_id: int
+    edges: tuple[Edge, ...]
+    """Odometry edges added (new keyframe = ``i``)."""
+    loops: tuple[Edge, ...]
+    """Loop edges added."""
+    seconds: float
+
+
+class Backend:
+    """Keyframe database + pose graph of one object."""
+
+    def __init__(self, config: BackendConfig | None = None, matcher: Matcher | None = None) -> None:
+        """Empty backend."""
+        self.config = config or BackendConfig()
+        c = self.config
+        self.db = KeyframeDatabase(matcher or SiftMatcher(c.sift), c.keyframes, c.verify, c.retrieval)
+        self.graph = PoseGraph(c.graph)
+        self._real_order: list[int] = []
+
+    @property
+    def poses(self) -> dict[int, FloatArray]:
+        """Current keyframe poses ``T_object_camera`` by id."""
+        return {k: v.copy() for k, v in self.graph.poses.items()}
+
+    def add_virtual_keyframes(self, views: Iterable[KeyframeLike], keyframe_ids: Sequence[int] | None = None,
+                              ) -> list[int]:
+        """Insert the prior's views as fixed keyframes.
+
+        Ids come from ``keyframe_ids`` (e.g. the mapper's), else from the views' ``keyframe_id``
+        when they have one, else the database assigns them.
+        """
+        ids = []
+        views = list(views)
+        if keyframe_ids is not None and len(keyframe_ids) != len(views):
+            msg = f"{len(views)} views but {len(keyframe_ids)} keyframe ids"
+            raise BackendError(msg)
+        for k, v in enumerate(views):
+            if not v.is_virtual:
+                msg = "add_virtual_keyframes got a real keyframe; use add_keyframe"
+                raise BackendError(msg)
+            kid = self.db.add(v, keyframe_ids[k] if keyframe_ids is not None else getattr(v, "keyframe_id", None))
+            self.graph.add_node(kid, v.T_object_camera, fixed=True)
+            ids.append(kid)
+        return ids
+
+    def should_add(self, frame: View | KeyframeLike, T_object_camera_estimate: FloatArray) -> KeyframeDecision:
+        """Keyframe decision for a tracked frame (see :meth:`KeyframeDatabase.should_add`)."""
+        return self.db.should_add(frame, T_object_camera_estimate)
+
+    def add_keyframe(self, keyframe: KeyframeLike, decision: KeyframeDecision | None = None,
+                     keyframe_id: int | None = None, *, detect_loops: bool = True,
+                     odometry_to: Sequence[int] | None = None) -> KeyframeUpdate:
+        """Insert a real keyframe at its ``T_object_camera`` estimate; add odometry and loop edges.
+
+        ``decision`` (from :meth:`should_add` on the same frame) saves extracting and matching again.
+        Odometry edges go to the decision's keyframe and the keyframes closest in viewing direction
+        (``neighbours`` in all), or only to ``odometry_to`` when given.
+        """
+        t0 = time.perf_counter()
+        if keyframe.is_virtual:
+            msg = "add_keyframe got a virtual keyframe; use add_virtual_keyframes"
+            raise BackendError(msg)
+        feats = decision.features if decision is not None else None
+        kid = self.db.add(keyframe, keyframe_id, feats)
+        first_real = not self._real_order
+        self.graph.add_node(kid, keyframe.T_object_camera, fixed=first_real and self.config.fix_first_real)
+        self._real_order.append(kid)
+        if not self.graph.fixed:  # no prior and first keyframe not fixed by config: something must anchor
+            self.graph.fixed.add(kid)
+        edges = self._odometry_edges(kid, decision, odometry_to)
+        loops = self.detect_loops(kid) if detect_loops else []
+        return KeyframeUpdate(kid, tuple(edges), tuple(loops), time.perf_counter() - t0)
+
+    def _odometry_edges(self, kid: int, decision: KeyframeDecision | None,
+                        odometry_to: Sequence[int] | None) -> list[Edge]:
+        entry = self.db[kid]
+        done: set[int] = set()
+        edges = []
+        if odometry_to is not None:
+            for other in odometry_to:
+                c = self.db.match(entry.features, other)
+                if c.ok:
+                    edges.append(Edge.from_correspondences(kid, other, c))
+            for e in edges:
+                self.graph.add_edge(e)
+            return edges
+        if decision is not None and decision.matches is not None and decision.closest_id is not None:
+            done.add(decision.closest_id)
+            if decision.matches.ok:
+                edges.append(Edge.from_correspondences(kid, decision.closest_id, decision.matches))
+        for other, _angle in self.db.closest(entry.T_object_camera, self.config.neighbours, exclude={kid}):
+            if other in done or len(done) >= self.config.neighbours:
+                continue
+            done.add(other)
+            c = self.db.match(entry.features, other)
+            if c.ok:
+                edges.append(Edge.from_correspondences(kid, other, c))
+        for e in edges:
+            self.graph.add_edge(e)
+        return edges
+
+    def detect_loops(self, keyframe_id: int) -> list[Edge]:
+        """Retrieve, verify and add loop edges from ``keyframe_id`` to non-neighbouring keyframes."""
+        cfg = self.config.loops
+        entry = self.db[keyframe_id]
+        recent = set(self._real_order[-(cfg.exclude_recent + 1):])
+        exclude = {keyframe_id} | self.graph.neighbours(keyframe_id) | recent
+        loops = []
+        for other, score in self.db.retrieve(entry.features, cfg.top_k, exclude):
+            if score < cfg.min_score:
+                continue
+            c = self.db.match(entry.features, other)
+            if not c.ok or c.num_inliers < cfg.min_inliers:
+                continue
+            T_est = np.linalg.inv(entry.T_object_camera) @ self.db[other].T_object_camera
+            dt, dr = pose_error(c.T_a_b, T_est)
+            if dr > cfg.max_rotation_deg or dt > cfg.max_translation_m:
+                log.debug("loop %d-%d rejected: %.1f deg / %.3f m off the estimate", keyframe_id, other, dr, dt)
+                continue
+            e = Edge.from_correspondences(keyframe_id, other, c, kind="loop")
+            self.graph.add_edge(e)
+            loops.append(e)
+        return loops
+
+    def optimize(self) -> PoseGraphResult:
+        """Optimise the pose graph; the database takes the refined poses. Give ``result.poses`` to mapping."""
+        result = self.graph.optimize()
+        self.db.update_poses(result.poses)
+        return result
+
+    def relocalize(self, frame: View | KeyframeLike) -> RelocalizationResult | None:
+        """The object's pose in ``frame`` from the database alone, or None (see :mod:`.relocalization`)."""
+        return relocalize(self.db, self.db.extract(frame), self.config.relocalization)
