@@ -109,6 +109,17 @@ def test_baseline_benchmark_smoke_recovers_poses_on_a_synthetic_box(synthetic: P
     assert all(e["trans_mm"] < 20 for e in est["reference_pose_errors"])
 
 
+@pytest.mark.usefixtures("single_torch_thread")
+def test_unpose_benchmark_smoke_beats_the_bar_on_a_synthetic_box(synthetic: Path, tmp_path: Path) -> None:
+    results = run_bench(BenchConfig("unpose", synthetic, tmp_path, views=(1, 4), settings=("known",)))
+    by_n = {run["views"]: run for run in results["runs"]}
+    for run in by_n.values():
+        assert run["summary"]["failures"] == 0
+        assert run["summary"]["adds_auc"] > 70, run["summary"]
+    assert by_n[4]["reconstruction"]["chamfer_mm"] < 6
+    assert by_n[4]["summary"]["add_auc"] > 50, by_n[4]["summary"]
+
+
 def test_bench_cli_writes_json_markdown_and_plots(synthetic: Path, tmp_path: Path) -> None:
     assert main(["--dataset", str(synthetic), "--views", "1", "--settings", "known", "--out", str(tmp_path)]) == 0
     doc = json.loads((tmp_path / "results.json").read_text())

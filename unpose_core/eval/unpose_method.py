@@ -17,6 +17,7 @@ import numpy as np
 
 from unpose_core.eval.methods import PoseResult, Reconstruction
 from unpose_core.eval.protocol import Observation, ReferenceView
+from unpose_core.geometry.pointcloud import rotation_angle_deg
 from unpose_core.session import SessionConfig
 from unpose_core.tracking import TrackingState
 
@@ -30,6 +31,10 @@ class UnposeMethodConfig:
     session: SessionConfig = SessionConfig(auto_keyframes=False)
     final_iterations_per_keyframe: int = 4
     """Mapping steps per keyframe after the last reference."""
+    max_odometry_deviation_m: float = 0.03
+    """A reference placed by re-registration farther than this from its odometry guess is dropped ..."""
+    max_odometry_deviation_deg: float = 15.0
+    """... or rotated more than this from it."""
 
 
 class UnposeMethod:
@@ -73,14 +78,28 @@ class UnposeMethod:
         return Reconstruction(pts, cols, poses)
 
     def _locate(self, ref: ReferenceView, first: ReferenceView) -> np.ndarray | None:
+        """Track a reference from its odometry guess; None when the result cannot be trusted.
+
+        A wrongly placed keyframe corrupts the model for every later frame, so a reference that only
+        re-registration could place, far from where odometry puts it, is left out instead.
+        """
         tracker = self.session.tracker
         assert tracker is not None
+        guess = None
         if ref.odometry_T_ref0_camera is not None and first.T_object_camera is not None:
-            tracker.reset(np.linalg.inv(first.T_object_camera @ ref.odometry_T_ref0_camera))
+            guess = np.linalg.inv(first.T_object_camera @ ref.odometry_T_ref0_camera)
+            tracker.reset(guess)
         result = tracker.track(ref.observation.frame, ref.observation.mask)
         if result.state != TrackingState.OK or result.T_camera_object is None:
             log.info("reference %d not located (%s): left out of the model", ref.observation.im_id, result.reason)
             return None
+        if guess is not None and result.registered:
+            dt = float(np.linalg.norm(result.T_camera_object[:3, 3] - guess[:3, 3]))
+            dr = rotation_angle_deg(result.T_camera_object[:3, :3], guess[:3, :3])
+            if dt > self.cfg.max_odometry_deviation_m or dr > self.cfg.max_odometry_deviation_deg:
+                log.info("reference %d re-registered %.0f mm / %.0f deg away from odometry: left out",
+                         ref.observation.im_id, dt * 1e3, dr)
+                return None
         return result.T_camera_object
 
     def estimate(self, observation: Observation) -> PoseResult:
