@@ -139,3 +139,28 @@ def test_bad_observations_raise_clear_errors(mesh: TexturedMesh) -> None:
         observe(nan_frame, mask)
     with pytest.raises(TrackingError, match="disagree"):
         observe(frame, mask[:-1])
+
+
+def test_pose_covariance_reflects_what_the_surface_constrains(mesh: TexturedMesh, model: ObjectModel) -> None:
+    T = random_pose(4)
+    frame, mask = view(mesh, T)
+    tracker = TrackerConfig().setup(model)
+    tracker.reset(T)
+    r = tracker.track(frame, mask)
+    assert r.covariance is not None
+    cov = r.covariance
+    assert cov.shape == (6, 6)
+    assert np.allclose(cov, cov.T, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(cov) >= -1e-15)
+    assert np.sqrt(cov[:3, :3].diagonal()).max() < 0.002  # a textured L-shape: sub-2 mm translation sigma
+    # A flat patch cannot constrain sliding along itself: that direction's variance is much larger.
+    flat = ObjectModel.from_points(np.c_[np.random.default_rng(0).uniform(-0.05, 0.05, (4000, 2)), np.zeros(4000)])
+    from unpose_core.tracking.icp import IcpConfig, ModelIcp  # noqa: PLC0415
+
+    icp = ModelIcp(flat, IcpConfig())
+    T_flat = np.eye(4)
+    T_flat[2, 3] = 0.5
+    pts = np.c_[np.random.default_rng(1).uniform(-0.04, 0.04, (1500, 2)), np.full(1500, 0.5)]
+    pts[:, 2] += np.random.default_rng(2).normal(0, 0.0005, 1500)
+    c = icp.covariance(pts, T_flat)
+    assert c[0, 0] > 100 * c[2, 2]  # x slides, z (the normal) is pinned

@@ -1,8 +1,11 @@
-"""``unpose demo``: replay the bundled sample bag across processes and report what arrives per topic.
+"""``unpose demo``: the bundled bag through the UnPose node graph, as on a robot.
 
-Two processes talk over DDS exactly as on a robot: ``unpose play`` publishes the bag, ``unpose
-monitor`` subscribes to every topic and decodes each message. Later pipeline issues put the node
-graph between them.
+1. Transport check: ``unpose play`` publishes the bag and ``unpose monitor`` (another process)
+   decodes every message and prints a table per topic; nothing may be lost or undecodable.
+2. The graph: the four nodes (prior, mapping, tracking, backend) start as separate processes and the
+   bag is replayed into them (``unpose replay``: lockstep with ``--rate 0``, else timed); the demo prints
+   per-object poses, ADD / ADD-S against the bag's ground truth, and per-node timings, drops and
+   memory. ``--timeout`` bounds the whole run: frames not replayed by then are skipped (and counted).
 """
 
 from __future__ import annotations
@@ -14,10 +17,13 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from unpose_core.io.bags import BagReader
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
 
 DEFAULT_BAG = Path(__file__).resolve().parents[1] / "bags" / "lmo_scene2"
 
@@ -26,6 +32,7 @@ def ros_env() -> dict[str, str]:
     """Environment for child processes: localhost-only discovery unless the user chose otherwise."""
     env = dict(os.environ)
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return env
 
 
@@ -37,14 +44,14 @@ def run_demo(bag: Path, rate: float, timeout_s: float) -> dict[str, dict[str, ob
     with tempfile.TemporaryDirectory(prefix="unpose_demo_") as tmp:
         report, ready = Path(tmp) / "report.json", Path(tmp) / "ready"
         py = [sys.executable, "-m", "unpose_ros.cli"]
-        monitor = subprocess.Popen([*py, "monitor", *(f"{t}:{typ}" for t, typ in topics.items()),
+        monitor = subprocess.Popen([*py, "monitor", *(f"{t}:{typ}" for t, typ in topics.items()),  # noqa: S603
                                     "--idle-timeout", "3", "--max-wait", str(timeout_s),
                                     "--json", str(report), "--ready-file", str(ready)], env=ros_env())
         try:
             deadline = time.monotonic() + 30
             while not ready.exists() and monitor.poll() is None and time.monotonic() < deadline:
                 time.sleep(0.05)
-            subprocess.run([*py, "play", str(bag), "--rate", str(rate)], env=ros_env(), check=True,
+            subprocess.run([*py, "play", str(bag), "--rate", str(rate)], env=ros_env(), check=True,  # noqa: S603
                            timeout=timeout_s)
             monitor.wait(timeout=timeout_s)
         finally:
@@ -58,14 +65,31 @@ def run_demo(bag: Path, rate: float, timeout_s: float) -> dict[str, dict[str, ob
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command-line entry point; exit 1 if any topic lost messages or failed to decode."""
-    p = argparse.ArgumentParser(prog="unpose demo", description=__doc__)
+    """Command-line entry point; exit 1 if any input was lost or undecodable, or the graph failed."""
+    p = argparse.ArgumentParser(prog="unpose demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bag", type=Path, default=DEFAULT_BAG)
-    p.add_argument("--rate", type=float, default=1.0, help="playback speed factor, 0 = as fast as possible")
-    p.add_argument("--timeout", type=float, default=300.0, help="seconds before giving up")
+    p.add_argument("--rate", type=float, default=0.0, help="playback speed factor, 0 = as fast as the graph keeps up")
+    p.add_argument("--timeout", type=float, default=600.0, help="seconds for the whole demo")
+    p.add_argument("--out", type=Path, default=None, help="keep the recording, models and logs here")
+    p.add_argument("--skip-graph", action="store_true", help="only the transport check")
     args = p.parse_args(argv)
+    t0 = time.monotonic()
     result = run_demo(args.bag, args.rate, args.timeout)
     bad = [t for t, r in result.items() if r["count"] != r["expected"] or r["decode_errors"]]
-    print(f"\n{len(result)} topics; "  # noqa: T201 - CLI output
+    print(f"\n{len(result)} topics; "  # noqa: T201
           + ("all messages arrived and decoded" if not bad else f"incomplete or undecodable: {bad}"))
-    return 1 if bad else 0
+    if args.skip_graph:
+        return 1 if bad else 0
+    from unpose_ros.replay import ReplayConfig, report, run_replay  # noqa: PLC0415
+
+    out = args.out or Path(tempfile.mkdtemp(prefix="unpose_demo_"))
+    budget = max(10.0, args.timeout - (time.monotonic() - t0) - 40.0)  # 40 s: start-up and shutdown
+    print(f"\nnode graph: prior, mapping, tracking, backend as separate processes; replay budget {budget:.0f} s",  # noqa: T201
+          flush=True)
+    results = run_replay(ReplayConfig(args.bag, out, args.rate, time_budget_s=budget))
+    print(report(results))  # noqa: T201
+    print(f"\nrecording, models, logs and results.json in {out}")  # noqa: T201
+    codes = results["exit_codes"].values()
+    graph_failed = results["frames_with_output"] == 0 or any(c not in (0, -2, -15) for c in codes)
+    return 1 if bad or graph_failed else 0

@@ -291,7 +291,7 @@ class PoseGraph:
         free = self._anchored(prepared)
         skipped = tuple(sorted(set(self.poses) - self.fixed - free))
         if skipped:
-            log.warning("pose graph: nodes %s have no edge path to a fixed node; left unchanged", skipped)
+            log.info("pose graph: nodes %s have no edge path to a fixed node; left unchanged", skipped)
         prepared = [p for p in prepared if (p.edge.i in free or p.edge.j in free)]
         e0, rmse0, n_res = self._cost(prepared, self.poses)
         poses = {k: v.copy() for k, v in self.poses.items()}

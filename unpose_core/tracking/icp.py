@@ -95,6 +95,39 @@ class ModelIcp:
                     break
         return np.linalg.inv(T_oc), fitness, rmse
 
+    def covariance(self, points_camera: FloatArray, T_camera_object: FloatArray, distance_m: float | None = None,
+                   ) -> FloatArray:
+        """6x6 covariance of ``T_camera_object`` from the point-to-plane fit, order (x y z rx ry rz).
+
+        Gauss-Newton's ``sigma^2 (J^T W J)^-1`` with the perturbation ``exp(delta) T`` in the camera
+        frame (``geometry_msgs/PoseWithCovariance``'s order); sigma^2 from the weighted residuals.
+        Directions the surface does not constrain (a sphere's spin) come out large, as they should.
+        """
+        tree = self.tree if self.tree is not None else cKDTree(self.model.points)
+        dist = distance_m if distance_m is not None else max(self.cfg.distances[-1] * self.diameter,
+                                                             self.cfg.min_distance_m)
+        T_oc = np.linalg.inv(T_camera_object)
+        Y = points_camera @ T_oc[:3, :3].T + T_oc[:3, 3]
+        d, j = tree.query(Y, distance_upper_bound=dist)
+        ok = np.isfinite(d)
+        if ok.sum() < 6:
+            return np.diag([1.0] * 3 + [np.pi ** 2] * 3)
+        R, t = T_camera_object[:3, :3], T_camera_object[:3, 3]
+        p_c = self.model.points[j[ok]] @ R.T + t
+        n_c = self.model.normals[j[ok]] @ R.T
+        q = points_camera[ok]
+        r = ((q - p_c) * n_c).sum(axis=1)
+        w = self.weights[j[ok]]
+        J = -np.concatenate([n_c, np.cross(p_c, n_c)], axis=1)
+        H = (J * w[:, None]).T @ J
+        sigma2 = float((w * r ** 2).sum() / max(w.sum() - 6.0, 1.0))
+        # A direction the surface leaves free has (nearly) no information: keep it invertible and let
+        # its variance come out huge, then cap every direction at 1 (m^2 or rad^2).
+        H = H + 1e-9 * max(float(np.trace(H)) / 6.0, 1e-12) * np.eye(6)
+        lam, V = np.linalg.eigh(sigma2 * np.linalg.inv(H))
+        cov = (V * np.clip(lam, 0.0, 1.0)) @ V.T
+        return 0.5 * (cov + cov.T)
+
     def discrepancy(self, points_camera: FloatArray, T_camera_object: FloatArray) -> float:
         """Median distance of the observed points to the posed model, metres (health signal b)."""
         src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_camera))

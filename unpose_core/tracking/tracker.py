@@ -81,6 +81,7 @@ class Tracker:
         self._T_prev: FloatArray | None = None
         self.frames = 0
         self.registrations = 0
+        self._last_points: FloatArray | None = None
         self.set_model(model, gaussian_field)
 
     def set_model(self, model: ObjectModel, gaussian_field: GaussianField | None = None) -> None:
@@ -133,6 +134,7 @@ class Tracker:
             self._T_prev = None
             return TrackResult(self.T_camera_object, self.state, 0.0, 0.0, float("inf"),
                                seconds=time.perf_counter() - t0, reason=str(err))
+        self._last_points = obs.points
         pred = self.predict()
         if pred is not None and self.state == TrackingState.OK:
             T = pred
@@ -149,6 +151,7 @@ class Tracker:
         t0 = time.perf_counter()
         obs = observe(frame, mask, min_pixels=self.cfg.min_pixels, max_points=self.cfg.max_observed_points,
                       seed=self.cfg.seed)
+        self._last_points = obs.points
         return self._register(obs, [], t0)
 
     def _register(self, obs: ObjectObservation, guesses: list[FloatArray], t0: float) -> TrackResult:
@@ -174,5 +177,6 @@ class Tracker:
             self._T_prev = self.T_camera_object
         self.T_camera_object = T
         self.state = TrackingState.OK
+        cov = self.icp.covariance(self._last_points, T) if self._last_points is not None else None
         return TrackResult(T, TrackingState.OK, score, inliers, disc, registered=registered,
-                           seconds=time.perf_counter() - t0)
+                           seconds=time.perf_counter() - t0, covariance=cov)

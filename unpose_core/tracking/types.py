@@ -106,3 +106,6 @@ class TrackResult:
     """Wall time of the frame."""
     reason: str = ""
     """Why the state is not OK, for logs."""
+    covariance: FloatArray | None = None
+    """(6, 6) covariance of the pose, order (x y z rx ry rz), m^2 / rad^2 (PoseWithCovariance's);
+    None when there is no estimate."""

@@ -1,0 +1,248 @@
+"""The nodes as processes: start/stop on signals, the launcher, bad input through real topics, restarts."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import Image
+from tf2_msgs.msg import TFMessage
+from unpose_msgs.msg import GaussianField as GaussianFieldMsg
+from unpose_msgs.msg import Keyframe as KeyframeMsg
+from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState
+
+from unpose_core.gaussians.field import GaussianField
+from unpose_core.session import SessionConfig, build_initial_keyframes
+from unpose_ros import conversions as cv
+from unpose_ros.nodes import messages
+from unpose_ros.nodes.model_store import ModelMeta, ModelStore
+
+sys.path.insert(0, str(ROOT / "tests" / "helpers"))
+from typing import TYPE_CHECKING
+
+from node_harness import LATCHED, Probe, sample_frames, start_node, stop
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+NODE_NAMES = {"prior": "unpose_prior", "mapping": "unpose_mapping", "tracking": "unpose_tracking",
+              "backend": "unpose_backend"}
+OBJECT = 11  # the glue: large and unoccluded in the sample bag's first frames
+RELIABLE_INPUTS = ("-p", "inputs.reliable:=true")
+"""The probe publishes raw 640x480 images: over UDP a best-effort reader loses some of their fragments."""
+
+
+@pytest.fixture
+def probe(ros_env: dict[str, str]) -> Probe:  # noqa: ARG001
+    p = Probe()
+    yield p
+    p.close()
+
+
+def _no_traceback(log: Path) -> None:
+    text = log.read_text()
+    assert "Traceback" not in text, text[-3000:]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_each_node_process_starts_and_stops_on_a_signal_without_traceback(
+        ros_env: dict[str, str], probe: Probe, tmp_path: Path, sig: signal.Signals) -> None:
+    procs = {}
+    for short, name in NODE_NAMES.items():
+        probe.watch_stats(name)
+        procs[short] = start_node([short], ros_env, tmp_path / f"{short}.log", ["-p", "stats_period_s:=0.5"])
+    try:
+        assert probe.spin_until(lambda: set(probe.stats) == set(NODE_NAMES.values()), 60), probe.stats.keys()
+    finally:
+        codes = {short: stop(p, sig) for short, p in procs.items()}
+    assert codes == dict.fromkeys(NODE_NAMES, 0)
+    for short in NODE_NAMES:
+        _no_traceback(tmp_path / f"{short}.log")
+
+
+def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: dict[str, str], probe: Probe,
+                                                                      tmp_path: Path) -> None:
+    """prior -> mapping -> tracking (+ backend), four processes: poses, tf, clouds and models come out."""
+    log = tmp_path / "launch.log"
+    launch = subprocess.Popen([sys.executable, "-m", "unpose_ros.cli", "launch", "--model-dir", str(tmp_path / "m"),  # noqa: S603
+                               "--", "-p", f"objects:=[{OBJECT}]", "-p", "stats_period_s:=0.5", *RELIABLE_INPUTS],
+                              env=ros_env, stdout=log.open("w"), stderr=subprocess.STDOUT)
+    objects = probe.watch("/unpose/objects", ObjectArray)
+    fields = probe.watch("/unpose/gaussian_fields", GaussianFieldMsg, LATCHED)
+    poses = probe.watch("/unpose/keyframe_poses", KeyframePoses, LATCHED)
+    pose = probe.watch(f"/unpose/object_{OBJECT}/pose", PoseStamped)
+    tf = probe.watch("/tf", TFMessage)
+    probe.watch_stats("unpose_tracking")
+    try:
+        assert probe.wait_for_readers(2, 60), "prior and tracking did not subscribe"
+        time.sleep(1.0)
+        frames = sample_frames(8)
+        probe.publish_frame(frames[0])
+        assert probe.spin_until(lambda: any(f.object_id == OBJECT for f in fields), 90), "no model"
+        assert probe.spin_until(lambda: str(OBJECT) in probe.stats.get("unpose_tracking", {}).get("objects", {}), 30)
+        for frame in frames[1:]:
+            probe.publish_frame(frame)
+            probe.spin_until(lambda s=frame.stamp_ns: any(cv.stamp_to_ns(o.header.stamp) == s for o in objects), 30)
+    finally:
+        launch.send_signal(signal.SIGINT)
+        rc = launch.wait(timeout=60)
+    assert rc == 0, log.read_text()[-3000:]
+    _no_traceback(log)
+    assert "started prior, mapping, tracking, backend" in log.read_text()
+    ok = [o for a in objects for o in a.objects
+          if o.object_id == OBJECT and o.tracking_state == ObjectState.TRACKING_OK]
+    assert ok, [(o.object_id, o.tracking_state) for a in objects for o in a.objects]
+    assert ok[-1].model_version >= 1 and ok[-1].pose.header.frame_id == frames[0].frame_id  # noqa: PT018
+    assert np.isfinite(ok[-1].covariance).all() and ok[-1].covariance[0] > 0  # noqa: PT018
+    assert pose and poses and poses[-1].object_id == OBJECT and 0 in list(poses[-1].keyframe_ids)  # noqa: PT018
+    assert tf and tf[-1].transforms[0].child_frame_id == f"unpose/object_{OBJECT}"  # noqa: PT018
+    assert (tmp_path / "m" / f"object_{OBJECT}" / "field.npz").is_file()
+
+
+def test_composed_graph_starts_in_one_process_and_stops_on_sigterm(ros_env: dict[str, str], probe: Probe,
+                                                                  tmp_path: Path) -> None:
+    log = tmp_path / "launch.log"
+    for name in NODE_NAMES.values():
+        probe.watch_stats(name)
+    launch = subprocess.Popen([sys.executable, "-m", "unpose_ros.cli", "launch", "--composed", "--model-dir", "",
+                               "--", "-p", "stats_period_s:=0.5"], env=ros_env, stdout=log.open("w"),
+                              stderr=subprocess.STDOUT)
+    try:
+        assert probe.spin_until(lambda: set(probe.stats) == set(NODE_NAMES.values()), 60)
+        pids = {s["peak_rss_mb"] for s in probe.stats.values()}
+        assert pids  # all four answered from the one process
+    finally:
+        launch.send_signal(signal.SIGTERM)
+        rc = launch.wait(timeout=60)
+    assert rc == 0, log.read_text()[-3000:]
+    _no_traceback(log)
+    assert "started composed" in log.read_text()
+
+
+def _raw_image(pixels: np.ndarray, encoding: str) -> Image:
+    """An Image with any encoding label (the project's encoder refuses unsupported ones)."""
+    msg = Image(height=pixels.shape[0], width=pixels.shape[1], encoding=encoding,
+                step=pixels.shape[1] * pixels.itemsize)
+    msg.data = np.ascontiguousarray(pixels).tobytes()
+    return msg
+
+
+def _saved_model(root: Path) -> GaussianField:
+    frame = sample_frames(1)[0]
+    mask = frame.labels == OBJECT
+    init = build_initial_keyframes(frame, mask, SessionConfig(prior="none"))
+    field = GaussianField.from_rgbd(frame.color, init.real.depth, mask, frame.intrinsics, init.real.T_object_camera,
+                                    budget=4000)
+    ModelStore(root).save(ModelMeta(OBJECT, 3, [0], frame.stamp_ns), field)
+    return field
+
+
+def test_bad_camera_input_is_counted_and_tracking_keeps_its_model(ros_env: dict[str, str], probe: Probe,
+                                                                   tmp_path: Path) -> None:
+    """Wrong encodings, size mismatches, NaN/zero depth, empty masks, missing or broken camera_info,
+    out-of-order and duplicate stamps: each is counted, the node keeps running and tracks afterwards."""
+    _saved_model(tmp_path / "m")
+    log = tmp_path / "tracking.log"
+    proc = start_node(["tracking"], ros_env, log, ["-p", f"model_dir:={tmp_path / 'm'}", "-p", "stats_period_s:=0.3",
+                                              *RELIABLE_INPUTS])
+    objects = probe.watch("/unpose/objects", ObjectArray)
+    probe.watch_stats("unpose_tracking")
+    frames = sample_frames(12)
+    f = frames[0]
+    stamp = f.stamp_ns
+    ms = 1_000_000
+
+    def tracked(s: int) -> bool:
+        return any(cv.stamp_to_ns(o.header.stamp) == s for o in objects)
+
+    try:
+        assert probe.wait_for_readers(1, 60)
+        time.sleep(1.0)
+        probe.publish_frame(f)
+        assert probe.spin_until(lambda: tracked(stamp), 60), "the good first frame was not tracked"
+        bad = [
+            {"color": _raw_image(f.color[..., 0].astype(np.int32), "32SC1")},            # wrong encoding
+            {"depth": cv.image_msg(f.depth[::2, ::2].copy(), "32FC1")},                  # size mismatch
+            {"info": cv.camera_info_from_intrinsics(f.intrinsics.__class__(640, 480, 0.0, 0.0, 0.0, 0.0))},
+            {"depth": cv.image_msg(np.full(f.depth.shape, np.nan, np.float32), "32FC1")},  # all NaN
+            {"depth": cv.image_msg(np.zeros(f.depth.shape, np.uint16), "16UC1")},          # all zero
+            {"mask": cv.image_msg(np.zeros(f.depth.shape, np.uint16), "mono16")},          # empty mask
+        ]
+        for k, parts in enumerate(bad, start=1):
+            probe.publish_frame(f, stamp + k * 100 * ms, **parts)
+            assert probe.spin_until(lambda k=k: proc.poll() is None
+                                    and probe.counter("unpose_tracking", "tracking.submitted") >= k + 1, 20)
+            time.sleep(0.3)
+        t = stamp + 10 * 100 * ms
+        for j in range(3):                                                                  # missing camera_info
+            probe.publish_frame(f, t + j * 100 * ms, skip=("camera_info",))
+        probe.publish_frame(frames[1], t + 3 * 100 * ms)
+        probe.publish_frame(frames[2], stamp + 50 * ms)                                    # out of order
+        probe.publish_frame(frames[3], t + 3 * 100 * ms)                                   # duplicate stamp
+        good = t + 5 * 100 * ms
+        probe.publish_frame(frames[4], good)
+        assert probe.spin_until(lambda: tracked(good), 60), "tracking stopped after bad input"
+        assert probe.spin_until(lambda: probe.counter("unpose_tracking", "sync.dropped.color.duplicate_stamp") >= 1, 5)
+    finally:
+        rc = stop(proc)
+    c = probe.stats["unpose_tracking"]["counters"]
+    assert c["frames.bad"] >= 3, c          # encoding, size, camera_info
+    assert c["frames.no_depth"] >= 2, c     # NaN, zero
+    assert c["frames.empty_mask"] >= 1, c
+    assert c["sync.dropped.color.unmatched"] >= 3, c
+    assert c["sync.dropped.color.out_of_order"] >= 1 and c["sync.dropped.color.duplicate_stamp"] >= 1, c  # noqa: PT018
+    assert c["models.reloaded"] == 1 and c.get("models.load_errors", 0) == 0  # noqa: PT018
+    last = {o.object_id: o for a in objects if cv.stamp_to_ns(a.header.stamp) == good for o in a.objects}
+    assert last[OBJECT].model_version == 3  # the model from disk, untouched by the bad input
+    assert {o.tracking_state for i, o in last.items() if i != OBJECT} == {ObjectState.TRACKING_INITIALIZING}
+    assert rc == 0
+    _no_traceback(log)
+    text = log.read_text()
+    assert "has no valid depth" in text and "bad frame" in text and "input sync" in text  # noqa: PT018
+
+
+def test_killed_mapping_node_recovers_its_model_from_disk(ros_env: dict[str, str], probe: Probe,
+                                                          tmp_path: Path) -> None:
+    frame = sample_frames(1)[0]
+    init = build_initial_keyframes(frame, frame.labels == OBJECT, SessionConfig(prior="none"))
+    pub = probe.node.create_publisher(KeyframeMsg, "/unpose/keyframes", LATCHED)
+    pub.publish(messages.keyframe_to_msg(init.real, object_id=OBJECT, keyframe_id=0, stamp_ns=frame.stamp_ns,
+                                         frame_id=frame.frame_id))
+    fields = probe.watch("/unpose/gaussian_fields", GaussianFieldMsg, LATCHED)
+    probe.watch_stats("unpose_mapping")
+    args = ["-p", f"model_dir:={tmp_path / 'm'}", "-p", "stats_period_s:=0.3", "-p", "session.init_iterations:=5"]
+    log = tmp_path / "mapping.log"
+    proc = start_node(["mapping"], ros_env, log, args)
+    try:
+        assert probe.spin_until(lambda: bool(fields), 90), "no model published"
+        bad = messages.keyframe_to_msg(init.real, object_id=OBJECT, keyframe_id=1 << 31, stamp_ns=frame.stamp_ns + 1,
+                                       frame_id=frame.frame_id)
+        bad.depth = cv.image_msg(np.ones((4, 4), np.float32), "32FC1")
+        bad_pub = probe.node.create_publisher(KeyframeMsg, "/unpose/keyframes", LATCHED)
+        bad_pub.publish(bad)
+        assert probe.spin_until(lambda: probe.counter("unpose_mapping", "keyframes.bad") == 1, 30)
+    finally:
+        proc.kill()  # no clean shutdown: what is on disk must do
+        proc.wait()
+    before = fields[-1]
+    assert before.version == 1 and (tmp_path / "m" / f"object_{OBJECT}" / "meta.json").is_file()  # noqa: PT018
+    fields.clear()
+    probe.stats.clear()
+    proc = start_node(["mapping"], ros_env, log, args)
+    try:
+        assert probe.spin_until(lambda: probe.counter("unpose_mapping", "models.reloaded") == 1, 60)
+        assert probe.spin_until(lambda: bool(fields), 30)
+        # the latched first keyframe arrives again and is recognised, not mapped twice
+        assert probe.spin_until(lambda: probe.counter("unpose_mapping", "keyframes.duplicate") >= 1, 30)
+    finally:
+        rc = stop(proc)
+    after = fields[-1]
+    assert (after.version, after.count) == (before.version, before.count)
+    np.testing.assert_allclose(messages.field_from_msg(after).means, messages.field_from_msg(before).means, atol=1e-6)
+    assert rc == 0

@@ -1,0 +1,58 @@
+# Parameters of the UnPose node graph (a ROS 2 parameter file). `unpose launch` gives it to every node;
+# with a full ROS install: `ros2 launch launch/unpose.launch.py params:=...`.
+# Everything sits under `/**` (each node reads the keys it declares) so that `-p name:=value` on the
+# command line overrides this file; node-specific sections would win over `-p`. Names mirror the core configs:
+# session.* = unpose_core.session.SessionConfig, session.mapping.* = MappingConfig, session.tracker.* =
+# TrackerConfig, session.alignment.* = AlignmentConfig (every scalar field is a parameter; see
+# `unpose node NAME --ros-args --log-level debug` or `ros2 param dump`). Parameters are read once at start.
+/**:
+  ros__parameters:
+    stats_period_s: 2.0          # ~/stats (std_msgs/String JSON: counters, drops, timings, peak RSS)
+    log_period_s: 30.0           # a stats line in the log
+    history_depth: 32            # transient-local history of model, keyframe and pose topics
+    inputs:                      # RealSense driver names (align_depth.enable:=true); remap freely
+      color: /camera/camera/color/image_raw
+      depth: /camera/camera/aligned_depth_to_color/image_raw
+      camera_info: /camera/camera/color/camera_info
+      mask: /camera/camera/instance_labels     # mono8/mono16 instance labels, 0 = background
+      transport: auto            # auto | raw | compressed (compressed = image_transport's compressed/compressedDepth)
+      sync_tolerance_ms: 5.0
+      sync_queue: 30
+      reliable: false            # false = sensor-data QoS (best effort), as camera drivers publish
+    session:
+      seed: 0
+      prior: embedded            # embedded | none
+      use_uncertainty: true
+      init_iterations: 40
+      keyframe_iterations: 20
+      keyframe_min_angle_deg: 30.0
+      keyframe_min_score: 0.5
+      model_min_opacity: 0.5
+      model_max_points: 6000
+      mapping:
+        device: cpu
+        init_budget: 12000
+        densify_budget: 4000
+        max_gaussians: 200000
+
+    # prior_node
+    min_mask_px: 200             # smallest mask (pixels) worth initializing from
+    retry_period_s: 1.0          # after a failed initialization
+    # prior_node and tracking_node
+    objects: [0]                 # object ids to handle; [0] = every id in the labels
+    camera_frame: ""             # "" = the images' frame_id
+    # mapping_node and tracking_node
+    model_dir: ""                # `unpose launch --model-dir` sets it; "" = no persistence
+    # mapping_node
+    keyframe_window: 0           # 0 = every keyframe in each update
+    cloud_min_opacity: 0.5
+    candidate_buffer: 16
+    # mapping_node and backend_node
+    queue_size: 64
+    # tracking_node
+    world_frame: ""              # set (and world_T_camera, or a /tf edge world -> camera) for pose_world
+    publish_tf: true
+    candidate_min_interval_s: 0.5
+    relocalization_period_s: 1.0
+    # backend_node
+    max_keyframes: 40

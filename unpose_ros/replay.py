@@ -1,0 +1,422 @@
+"""``unpose replay BAG``: play a rosbag2 into the node graph, record its outputs, score them.
+
+1. The graph is launched (separate processes, or ``--composed``; ``--no-launch`` uses a running one)
+   with a fresh model directory in ``--out``.
+2. The bag's camera topics are published, in real time (``--rate 1``), faster or slower, or with
+   ``--rate 0`` as fast as the graph keeps up: each frame waits for its ObjectArray (and, the first
+   time an object appears, for its first model to reach tracking).
+3. Every output topic (objects, per-object poses, /tf, fields, clouds, keyframes, poses, markers, node
+   stats) is written raw to a new bag ``<out>/bag`` together with the input ground truth.
+4. With ground truth (``/unpose/ground_truth/objects``) ADD / ADD-S are printed per object. The
+   estimated object frame is the first camera's at the object centre, not the GT model's, so it is
+   tied to the GT once, at the first estimate (as the benchmark's reference-view protocol does); model
+   points come from ``--models`` (a BOP models folder) or else from the reconstructed cloud.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import threading
+import time
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import rclpy
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+from sensor_msgs.msg import PointCloud2
+from std_msgs.msg import String
+from unpose_msgs.msg import GaussianField, ObjectArray, ObjectState
+
+from unpose_core.errors import UnposeError
+from unpose_core.eval import metrics
+from unpose_core.io import topics
+from unpose_core.io.bags import BagReader, BagWriter
+from unpose_core.io.messages import pose_to_matrix, stamp_to_ns
+from unpose_ros.conversions import matrix_from_pose, point_cloud2_to_arrays
+from unpose_ros.launch import DEFAULT_PARAMS, LaunchConfig, Launcher
+from unpose_ros.msg_types import message_class
+from unpose_ros.nodes.base import latched_qos, reliable_qos
+from unpose_ros.nodes.runner import NODES
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+OUTPUTS: dict[str, tuple[str, str]] = {
+    "unpose/objects": ("unpose_msgs/msg/ObjectArray", "reliable"),
+    "/tf": ("tf2_msgs/msg/TFMessage", "reliable"),
+    "unpose/markers": ("visualization_msgs/msg/MarkerArray", "reliable"),
+    "unpose/gaussian_fields": ("unpose_msgs/msg/GaussianField", "latched"),
+    "unpose/completed_clouds": ("sensor_msgs/msg/PointCloud2", "latched"),
+    "unpose/keyframe_poses": ("unpose_msgs/msg/KeyframePoses", "latched"),
+    "unpose/prior_views": ("unpose_msgs/msg/PriorViews", "latched"),
+    "unpose/keyframes": ("unpose_msgs/msg/Keyframe", "latched"),
+    "unpose/keyframe_candidates": ("unpose_msgs/msg/Keyframe", "reliable"),
+    **{f"/unpose_{n}/stats": ("std_msgs/msg/String", "latched") for n in NODES},
+}
+"""Recorded topics (relative ones resolve in the replay node's namespace) and their QoS."""
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """One replay."""
+
+    bag: Path
+    out: Path
+    """Output folder: ``bag/`` (recording), ``models/``, ``results.json``, ``logs/``."""
+    rate: float = 1.0
+    """Playback speed factor; 0 = lockstep (as fast as the graph keeps up)."""
+    models: Path | None = None
+    """BOP models folder for ADD / ADD-S (else the reconstruction)."""
+    launch: bool = True
+    composed: bool = False
+    params_file: Path | None = DEFAULT_PARAMS
+    namespace: str = ""
+    frame_timeout_s: float = 30.0
+    """Lockstep: longest wait for one frame's ObjectArray."""
+    init_timeout_s: float = 120.0
+    """Lockstep: longest wait for an object's first model."""
+    max_frames: int = 0
+    """Play only the first frames (0 = all)."""
+    time_budget_s: float = 0.0
+    """Stop playing new frames after this long (0 = no limit); the rest count as ``skipped``."""
+    storage: str = "mcap"
+    ros_args: tuple[str, ...] = ()
+
+
+class Replay(Node):
+    """Publishes the bag's frames and records the graph's outputs (one node, spun on a thread)."""
+
+    def __init__(self, cfg: ReplayConfig, bag: BagReader, writer: BagWriter, context: Context) -> None:
+        """Create publishers for the bag's camera topics and raw subscriptions for the outputs."""
+        super().__init__("unpose_replay", context=context, namespace=cfg.namespace or None)
+        self.cfg, self.writer = cfg, writer
+        self.lock = threading.Condition()
+        self.frame_topics = [t for t in topics.FrameTopics().resolve(bag.topics).as_tuple() if t in bag.topics]
+        self.pubs = {t: self.create_publisher(message_class(bag.topics[t][0]), t, reliable_qos(10))
+                     for t in self.frame_topics}
+        self.objects: dict[int, dict[int, tuple[np.ndarray, int]]] = {}
+        """stamp -> object id -> (T_camera_object, tracking state)."""
+        self.arrival: dict[int, float] = {}
+        self.published_at: dict[int, float] = {}
+        self.fields: dict[int, int] = {}
+        self.clouds: dict[int, np.ndarray] = {}
+        self.stats: dict[str, dict[str, Any]] = {}
+        self.recorded: defaultdict[str, int] = defaultdict(int)
+        self._subscribed: set[str] = set()
+        for topic, (msgtype, qos) in OUTPUTS.items():
+            self._record(topic, msgtype, qos)
+        self.create_timer(1.0, self._discover_pose_topics)
+
+    def _record(self, topic: str, msgtype: str, qos: str) -> None:
+        sub = self.create_subscription(message_class(msgtype), topic, lambda raw, t=topic: self._on_raw(t, raw),
+                                       latched_qos(32) if qos == "latched" else reliable_qos(100), raw=True)
+        name = sub.topic_name
+        self._subscribed.add(name)
+        self.writer.add_topic(name, msgtype)
+        self._names = getattr(self, "_names", {}) | {topic: name}
+
+    def _discover_pose_topics(self) -> None:
+        for name, types in self.get_topic_names_and_types():
+            if name.endswith("/pose") and "/unpose/object_" in name and name not in self._subscribed:
+                self._subscribed.add(name)
+                self.writer.add_topic(name, types[0])
+                self.create_subscription(message_class(types[0]), name, lambda raw, t=name: self._write(t, raw),
+                                         reliable_qos(100), raw=True)
+
+    def _write(self, name: str, raw: bytes) -> None:
+        with self.lock:
+            self.writer.write_raw(name, time.time_ns(), raw)
+            self.recorded[name] += 1
+
+    def _on_raw(self, topic: str, raw: bytes) -> None:
+        self._write(self._names[topic], raw)
+        now = time.monotonic()
+        if topic == "unpose/objects":
+            msg = deserialize_message(raw, ObjectArray)
+            stamp = stamp_to_ns(msg.header.stamp)
+            poses = {int(o.object_id): (matrix_from_pose(o.pose.pose), int(o.tracking_state)) for o in msg.objects
+                     if o.tracking_state not in (ObjectState.TRACKING_UNINITIALIZED, ObjectState.TRACKING_INITIALIZING)}
+            waiting = {int(o.object_id): -1 for o in msg.objects
+                       if o.tracking_state == ObjectState.TRACKING_INITIALIZING}
+            with self.lock:
+                self.objects[stamp] = poses | waiting  # type: ignore[operator]
+                self.arrival[stamp] = now
+                self.lock.notify_all()
+        elif topic == "unpose/gaussian_fields":
+            msg = deserialize_message(raw, GaussianField)
+            with self.lock:
+                self.fields[int(msg.object_id)] = int(msg.version)
+                self.lock.notify_all()
+        elif topic == "unpose/completed_clouds":
+            msg = deserialize_message(raw, PointCloud2)
+            object_id = int(msg.header.frame_id.rsplit("_", 1)[-1])
+            cloud = point_cloud2_to_arrays(msg)
+            with self.lock:
+                self.clouds[object_id] = np.stack([cloud["x"], cloud["y"], cloud["z"]], axis=1).astype(np.float64)
+        elif topic.endswith("/stats"):
+            with self.lock:
+                self.stats[topic.split("/")[1]] = json.loads(deserialize_message(raw, String).data)
+                self.lock.notify_all()
+
+    def wait_for(self, predicate: Any, timeout_s: float) -> bool:  # noqa: ANN401
+        """Wait until ``predicate()`` (called under the lock) is true."""
+        deadline = time.monotonic() + timeout_s
+        with self.lock:
+            while not predicate():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self.lock.wait(min(left, 0.2))
+        return True
+
+    def tracking_has_model(self, object_id: int) -> bool:
+        """Tracking reports a model for the object in its ~/stats (call under the lock)."""
+        return str(object_id) in self.stats.get("unpose_tracking", {}).get("objects", {})
+
+    def subscribers_ready(self, count: int) -> bool:
+        """Every camera topic has ``count`` subscribers (each node picks raw or compressed as it arrives)."""
+        return all(p.get_subscription_count() >= count for p in self.pubs.values())
+
+
+def frame_groups(bag: BagReader, frame_topics: list[str]) -> list[tuple[int, int, list[Any]]]:
+    """Group the bag's camera messages by header stamp: (stamp, log time, messages), in log order."""
+    groups: dict[int, tuple[int, list[Any]]] = {}
+    for message in bag.messages(frame_topics):
+        stamp = stamp_to_ns(bag.deserialize(message).header.stamp)  # type: ignore[attr-defined]
+        groups.setdefault(stamp, (message.log_time_ns, []))[1].append(message)
+    return sorted(((s, t, m) for s, (t, m) in groups.items()), key=lambda g: g[1])
+
+
+def ground_truth(bag: BagReader, writer: BagWriter) -> dict[int, dict[int, np.ndarray]]:
+    """GT poses per stamp (also copied into the recording)."""
+    out: dict[int, dict[int, np.ndarray]] = {}
+    if topics.GROUND_TRUTH not in bag.topics:
+        return out
+    writer.add_topic(topics.GROUND_TRUTH, bag.topics[topics.GROUND_TRUTH][0])
+    for message in bag.messages([topics.GROUND_TRUTH]):
+        writer.write_raw(topics.GROUND_TRUTH, message.log_time_ns, message.rawdata)
+        msg = bag.deserialize(message)
+        out[stamp_to_ns(msg.header.stamp)] = {  # type: ignore[attr-defined]
+            int(o.object_id): pose_to_matrix(o.pose.pose.position, o.pose.pose.orientation) for o in msg.objects}  # type: ignore[attr-defined]
+    return out
+
+
+def play(node: Replay, groups: list[tuple[int, int, list[Any]]], cfg: ReplayConfig) -> dict[str, int]:  # noqa: C901
+    """Publish the frames; returns counts (published, frames without output, init waits that timed out)."""
+    counts = {"published": 0, "no_output": 0, "init_timeouts": 0, "skipped": 0}
+    waited: set[int] = set()
+    start_wall, start_log = time.monotonic(), groups[0][1] if groups else 0
+    for stamp, log_time, msgs in groups:
+        if cfg.time_budget_s and time.monotonic() - start_wall > cfg.time_budget_s:
+            counts["skipped"] += 1
+            continue
+        if cfg.rate > 0 and (delay := start_wall + (log_time - start_log) * 1e-9 / cfg.rate - time.monotonic()) > 0:
+            time.sleep(delay)
+        node.published_at[stamp] = time.monotonic()
+        for message in msgs:
+            node.pubs[message.topic].publish(message.rawdata)
+        counts["published"] += 1
+        if cfg.rate > 0:
+            continue
+        if not node.wait_for(lambda s=stamp: s in node.objects, cfg.frame_timeout_s):
+            counts["no_output"] += 1
+            continue
+        with node.lock:
+            new = [i for i, v in node.objects[stamp].items() if v == -1 and i not in waited]
+        if not new:
+            continue
+        # A new object: once the prior has seen this frame, wait for its model to reach tracking.
+        node.wait_for(lambda s=stamp: node.stats.get("unpose_prior", {}).get("last_stamp_ns", 0) >= s,
+                      cfg.frame_timeout_s)
+        for object_id in new:
+            with node.lock:
+                status = node.stats.get("unpose_prior", {}).get("objects", {}).get(str(object_id))
+            if status != "initialized":
+                continue
+            waited.add(object_id)
+            if not node.wait_for(lambda i=object_id: node.tracking_has_model(i), cfg.init_timeout_s):
+                counts["init_timeouts"] += 1
+    return counts
+
+
+def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
+    """Launch, play, record, score; returns the results (also written to ``<out>/results.json``)."""
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    launcher = None
+    if cfg.launch:
+        launcher = Launcher(LaunchConfig(composed=cfg.composed, params_file=cfg.params_file,
+                                         model_dir=str(cfg.out / "models"), namespace=cfg.namespace,
+                                         ros_args=cfg.ros_args, log_dir=cfg.out / "logs"))
+        launcher.start()
+    context = Context()
+    rclpy.init(context=context)
+    t_start = time.monotonic()
+    try:
+        with BagReader(cfg.bag) as bag, BagWriter(cfg.out / "bag", cfg.storage) as writer:  # type: ignore[arg-type]
+            gt = ground_truth(bag, writer)
+            node = Replay(cfg, bag, writer, context)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            spinner = threading.Thread(target=executor.spin, daemon=True)
+            spinner.start()
+            groups = frame_groups(bag, node.frame_topics)
+            groups = groups[: cfg.max_frames] if cfg.max_frames else groups
+            readers = 2 if cfg.launch else 1  # prior and tracking take camera frames
+            if not node.wait_for(lambda: node.subscribers_ready(readers), 120.0):
+                msg = f"the graph did not subscribe to {node.frame_topics} within 120 s (see {cfg.out / 'logs'})"
+                raise UnposeError(msg)
+            time.sleep(1.0)  # let every node's subscriptions match (sensor-data QoS keeps no history)
+            t_play = time.monotonic()
+            counts = play(node, groups, cfg)
+            last = max(node.published_at, default=0)
+            node.wait_for(lambda: last in node.objects, cfg.frame_timeout_s)
+            time.sleep(2.5)  # the nodes' last ~/stats
+            play_s = time.monotonic() - t_play
+            executor.shutdown(timeout_sec=5)
+            with node.lock:
+                objects, clouds, stats = dict(node.objects), dict(node.clouds), dict(node.stats)
+                published, arrival = dict(node.published_at), dict(node.arrival)
+                recorded = dict(node.recorded)
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+        codes = launcher.stop() if launcher is not None else {}
+    latency = [arrival[s] - published[s] for s in arrival if s in published]
+    results: dict[str, Any] = {
+        "bag": str(cfg.bag), "rate": cfg.rate, "frames": len(groups), **counts,
+        "frames_with_output": len(objects), "play_seconds": play_s, "total_seconds": time.monotonic() - t_start,
+        "end_to_end_latency_ms": {"p50": float(np.percentile(latency, 50) * 1e3),
+                                  "p95": float(np.percentile(latency, 95) * 1e3)} if latency else {},
+        "objects": score_objects(gt, objects, clouds, cfg.models, sorted(published)),
+        "nodes": stats, "exit_codes": codes, "recorded": recorded, "recording": str(cfg.out / "bag"),
+    }
+    (cfg.out / "results.json").write_text(json.dumps(results, indent=1, default=float))
+    return results
+
+
+def report(results: dict[str, Any]) -> str:
+    """Markdown tables: per-object accuracy and per-node timings."""
+    e2e = results["end_to_end_latency_ms"]
+    latency = f"p50 {e2e['p50']:.0f} ms, p95 {e2e['p95']:.0f} ms" if e2e else "n/a"
+    lines = [f"replayed {results['published']} of {results['frames']} frames of {results['bag']} at rate "  # noqa: ISC004
+             f"{results['rate']} in {results['play_seconds']:.1f} s; {results['frames_with_output']} ObjectArrays; "
+             f"end-to-end latency {latency}", ""]
+    rows = ["| object | GT frames | estimated | tracked ok | ADD AUC | ADD-S AUC | ADD med mm | ADD-S med mm | "  # noqa: ISC004
+            "last pose (x y z m) | model points |", "|---:|---:|---:|---:|---:|---:|---:|---:|---|---|"]
+    for object_id, r in sorted(results["objects"].items(), key=lambda kv: int(kv[0])):
+        pose = " ".join(f"{v:.3f}" for v in r["last_position"]) if r["last_position"] else "-"
+        rows.append(f"| {object_id} | {r['gt_frames']} | {r['estimated']} | {r['ok']} | {r['add_auc']:.1f} | "
+                    f"{r['adds_auc']:.1f} | {r['add_median_mm']:.1f} | {r['adds_median_mm']:.1f} | {pose} | "
+                    f"{r['model_points']} |")
+    return "\n".join([*lines, *rows, "", stats_table(results["nodes"])])
+
+
+# --- scoring --------------------------------------------------------------------------------------
+def score_objects(gt: dict[int, dict[int, np.ndarray]], objects: dict[int, dict[int, Any]],
+                  clouds: dict[int, np.ndarray], models: Path | None, stamps: list[int]) -> dict[str, Any]:
+    """ADD / ADD-S per GT object over the replayed frames (only TRACKING_OK poses count; others = inf)."""
+    out: dict[str, Any] = {}
+    ids = sorted({i for s in stamps for i in gt.get(s, {})})
+    infos = {}
+    if models is not None:
+        from unpose_core.io.bop import load_models_info  # noqa: PLC0415
+
+        infos = load_models_info(models)
+    for object_id in ids:
+        gt_stamps = [s for s in stamps if object_id in gt.get(s, {})]
+        est = {s: objects[s][object_id] for s in gt_stamps if object_id in objects.get(s, {})
+               and objects[s][object_id] != -1}
+        ok = [s for s in gt_stamps if s in est and est[s][1] == ObjectState.TRACKING_OK]
+        row: dict[str, Any] = {"gt_frames": len(gt_stamps), "estimated": len(est), "ok": len(ok),
+                               "add_auc": float("nan"), "adds_auc": float("nan"), "add_median_mm": float("nan"),
+                               "adds_median_mm": float("nan"), "model_points": "none", "last_position": None}
+        out[str(object_id)] = row
+        if not ok:
+            continue
+        row["last_position"] = [float(v) for v in est[ok[-1]][0][:3, 3]]
+        # The estimate's object frame is tied to the GT model frame at the first good estimate.
+        T_our_gt = np.linalg.inv(est[ok[0]][0]) @ gt[ok[0]][object_id]
+        if models is not None and object_id in infos:
+            from unpose_core.eval.bench import load_gt_model  # noqa: PLC0415
+
+            points = load_gt_model(models, object_id, infos[object_id]).points
+            row["model_points"] = f"BOP model ({len(points)})"
+        elif object_id in clouds and len(clouds[object_id]):
+            cloud = clouds[object_id]
+            T_gt_our = np.linalg.inv(T_our_gt)
+            points = cloud @ T_gt_our[:3, :3].T + T_gt_our[:3, 3]
+            row["model_points"] = f"reconstruction ({len(points)})"
+        else:
+            continue
+        add, adds = [], []
+        for s in gt_stamps[gt_stamps.index(ok[0]) + 1:]:
+            if s in ok:
+                T_est = est[s][0] @ T_our_gt
+                add.append(metrics.add_error(T_est, gt[s][object_id], points))
+                adds.append(metrics.adds_error(T_est, gt[s][object_id], points))
+            else:
+                add.append(float("inf"))
+                adds.append(float("inf"))
+        if add:
+            row.update(add_auc=metrics.auc(add), adds_auc=metrics.auc(adds),
+                       add_median_mm=float(np.median(add) * 1e3), adds_median_mm=float(np.median(adds) * 1e3))
+    return out
+
+
+def stats_table(nodes: dict[str, dict[str, Any]]) -> str:
+    """Per node: main timings, drops, errors, peak RSS (from their last ~/stats)."""
+    rows = ["| node | timings ms (p50 / p95, n) | dropped | errors / bad input | peak RSS MB |",
+            "|---|---|---|---|---:|"]
+    for name, snap in sorted(nodes.items()):
+        timings = ", ".join(f"{k} {v['p50']:.0f} / {v['p95']:.0f} ({v['n']})" for k, v in snap["timings_ms"].items())
+        counters = snap["counters"]
+        dropped = {k: v for k, v in counters.items() if ("dropped" in k or "overflow" in k) and v}
+        bad = {k: v for k, v in counters.items() if ("error" in k or "bad" in k or "failed" in k) and v}
+        rows.append(f"| {name} | {timings or '-'} | {dropped or 0} | {bad or 0} | {snap['peak_rss_mb']:.0f} |")
+    return "\n".join(rows)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``unpose replay BAG [--rate R] [--out DIR] [--models DIR] [--composed] [-- ROS args]``."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    ros_args = args[args.index("--") + 1:] if "--" in args else []
+    own = args[: args.index("--")] if "--" in args else args
+    p = argparse.ArgumentParser(prog="unpose replay", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("bag", type=Path)
+    p.add_argument("--rate", type=float, default=1.0, help="speed factor; 0 = as fast as the graph keeps up")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default: a new temporary one)")
+    p.add_argument("--models", type=Path, default=None, help="BOP models folder for ADD/ADD-S")
+    p.add_argument("--composed", action="store_true", help="run the graph in one process")
+    p.add_argument("--no-launch", action="store_true", help="use an already running graph")
+    p.add_argument("--params", type=Path, default=DEFAULT_PARAMS)
+    p.add_argument("--max-frames", type=int, default=0)
+    p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
+    p.add_argument("--json", action="store_true", help="print results.json instead of the tables")
+    a = p.parse_args(own)
+    out = a.out or Path(tempfile.mkdtemp(prefix="unpose_replay_"))
+    cfg = ReplayConfig(a.bag, out, a.rate, a.models, not a.no_launch, a.composed, a.params, max_frames=a.max_frames,
+                       storage=a.storage, ros_args=tuple(ros_args))
+    try:
+        results = run_replay(cfg)
+    except (UnposeError, OSError) as err:
+        print(f"unpose replay: {err}", file=sys.stderr)  # noqa: T201
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    print(json.dumps(results, indent=1, default=float) if a.json else report(results))  # noqa: T201
+    print(f"\nrecording, models, logs and results.json in {out}")  # noqa: T201
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
