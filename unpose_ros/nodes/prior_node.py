@@ -42,7 +42,7 @@ class PriorNode(UnposeNode):
         self.config = self.declare_config("session", SessionConfig())
         self.objects = set(self.param("objects", [0], "object ids to initialize; [0] = every id in the labels"))
         self.objects.discard(0)
-        self.min_mask_px = self.param("min_mask_px", 200, "smallest mask (pixels) worth initializing from")
+        self.min_mask_px = self.param("min_mask_px", 1500, "smallest mask (pixels) worth initializing from")
         self.retry_s = self.param("retry_period_s", 1.0, "after a failed initialization, wait this long")
         self.camera_frame = self.param("camera_frame", "", "override of the images' frame_id")
         self.prior = make_prior(self.config)

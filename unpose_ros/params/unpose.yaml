@@ -36,7 +36,7 @@
         max_gaussians: 200000
 
     # prior_node
-    min_mask_px: 200             # smallest mask (pixels) worth initializing from
+    min_mask_px: 1500            # smallest mask (pixels) worth initializing from (a tiny first view makes a poor model)
     retry_period_s: 1.0          # after a failed initialization
     # prior_node and tracking_node
     objects: [0]                 # object ids to handle; [0] = every id in the labels
