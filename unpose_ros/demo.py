@@ -73,6 +73,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=600.0, help="seconds for the whole demo")
     p.add_argument("--out", type=Path, default=None, help="keep the recording, models and logs here")
     p.add_argument("--skip-graph", action="store_true", help="only the transport check")
+    p.add_argument("--max-frames", type=int, default=60,
+                   help="frames replayed through the graph (0 = all 150; about 5 s per frame with three objects "
+                        "on a 2-core CPU)")
     args = p.parse_args(argv)
     t0 = time.monotonic()
     result = run_demo(args.bag, args.rate, args.timeout)
@@ -87,7 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     budget = max(10.0, args.timeout - (time.monotonic() - t0) - 40.0)  # 40 s: start-up and shutdown
     print(f"\nnode graph: prior, mapping, tracking, backend as separate processes; replay budget {budget:.0f} s",  # noqa: T201
           flush=True)
-    results = run_replay(ReplayConfig(args.bag, out, args.rate, time_budget_s=budget))
+    results = run_replay(ReplayConfig(args.bag, out, args.rate, time_budget_s=budget, max_frames=args.max_frames))
     print(report(results))  # noqa: T201
     print(f"\nrecording, models, logs and results.json in {out}")  # noqa: T201
     codes = results["exit_codes"].values()
