@@ -248,3 +248,29 @@ def test_backend_adapter_runs_the_pose_graph_with_fixed_first_views_and_relocali
     assert T is not None
     assert pose_error(np.linalg.inv(T), real[4].T_object_camera)[0] < 0.01
     assert adapter.relocalize(99, query) is None  # unknown object
+
+
+def test_looped_replay_restamps_every_pass_after_the_last() -> None:
+    from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
+
+    from unpose_ros.replay import looped, restamp_cdr  # noqa: PLC0415
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    header, time_t = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
+    info_t = ts.types["sensor_msgs/msg/CameraInfo"]
+    info = ts.deserialize_cdr(bytes(ts.serialize_cdr(info_t(
+        header=header(stamp=time_t(sec=5, nanosec=999_000_000), frame_id="cam"), height=480, width=640,
+        distortion_model="plumb_bob", d=np.zeros(5), k=np.eye(3).ravel(), r=np.eye(3).ravel(),
+        p=np.zeros(12), binning_x=0, binning_y=0,
+        roi=ts.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)),
+        info_t.__msgtype__)), info_t.__msgtype__)
+    raw = bytes(ts.serialize_cdr(info, info_t.__msgtype__))
+    moved = ts.deserialize_cdr(restamp_cdr(raw, 2_500_000), info_t.__msgtype__)
+    assert (moved.header.stamp.sec, moved.header.stamp.nanosec) == (6, 1_500_000)
+    assert moved.header.frame_id == "cam" and moved.width == 640  # the rest untouched
+    groups = [(100, 1000, ["a"]), (200, 1100, ["b"]), (300, 1200, ["c"])]
+    out = looped(groups, 3)
+    stamps = [g[0] for g in out]
+    assert len(out) == 9
+    assert stamps == sorted(stamps) and len(set(stamps)) == 9  # strictly increasing across passes
+    assert out[3][2] == [("a", 300)]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import struct
 import sys
 import tempfile
 import threading
@@ -86,6 +87,9 @@ class ReplayConfig:
     """Lockstep: longest wait for an object's first model."""
     max_frames: int = 0
     """Play only the first frames (0 = all)."""
+    loops: int = 1
+    """Play the frames this many times, each pass restamped after the last (a longer stream for load
+    tests; ground truth scores the first pass)."""
     time_budget_s: float = 0.0
     """Stop playing new frames after this long (0 = no limit); the rest count as ``skipped``."""
     storage: str = "mcap"
@@ -210,6 +214,34 @@ def ground_truth(bag: BagReader, writer: BagWriter) -> dict[int, dict[int, np.nd
     return out
 
 
+def restamp_cdr(rawdata: bytes, offset_ns: int) -> bytes:
+    """The message with ``header.stamp`` moved by ``offset_ns``.
+
+    Every camera message type starts with a std_msgs/Header, whose stamp (int32 sec, uint32 nanosec)
+    follows the 4-byte CDR encapsulation header, so the stamp is patched in place.
+    """
+    little = rawdata[1] == 1  # CDR_LE = 0x0001, CDR_BE = 0x0000
+    fmt = "<iI" if little else ">iI"
+    sec, nsec = struct.unpack_from(fmt, rawdata, 4)
+    total = sec * 1_000_000_000 + nsec + offset_ns
+    out = bytearray(rawdata)
+    struct.pack_into(fmt, out, 4, total // 1_000_000_000, total % 1_000_000_000)
+    return bytes(out)
+
+
+def looped(groups: list[tuple[int, int, list[Any]]], loops: int) -> list[tuple[int, int, list[Any]]]:
+    """``groups`` repeated ``loops`` times, each pass shifted in stamp and log time past the previous."""
+    if loops <= 1 or not groups:
+        return groups
+    span = groups[-1][1] - groups[0][1]
+    period = span // max(len(groups) - 1, 1)
+    out = list(groups)
+    for k in range(1, loops):
+        shift = k * (span + period)
+        out += [(stamp + shift, log + shift, [(m, shift) for m in msgs]) for stamp, log, msgs in groups]
+    return out
+
+
 def play(node: Replay, groups: list[tuple[int, int, list[Any]]], cfg: ReplayConfig) -> dict[str, int]:  # noqa: C901
     """Publish the frames; returns counts (published, frames without output, init waits that timed out)."""
     counts = {"published": 0, "no_output": 0, "init_timeouts": 0, "skipped": 0}
@@ -223,7 +255,11 @@ def play(node: Replay, groups: list[tuple[int, int, list[Any]]], cfg: ReplayConf
             time.sleep(delay)
         node.published_at[stamp] = time.monotonic()
         for message in msgs:
-            node.pubs[message.topic].publish(message.rawdata)
+            if isinstance(message, tuple):  # a looped pass: restamp
+                message, shift = message
+                node.pubs[message.topic].publish(restamp_cdr(message.rawdata, shift))
+            else:
+                node.pubs[message.topic].publish(message.rawdata)
         counts["published"] += 1
         if cfg.rate > 0:
             continue
@@ -270,6 +306,7 @@ def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
             spinner.start()
             groups = frame_groups(bag, node.frame_topics)
             groups = groups[: cfg.max_frames] if cfg.max_frames else groups
+            groups = looped(groups, cfg.loops)
             readers = 2 if cfg.launch else 1  # prior and tracking take camera frames
             if not node.wait_for(lambda: node.subscribers_ready(readers), 120.0):
                 msg = f"the graph did not subscribe to {node.frame_topics} within 120 s (see {cfg.out / 'logs'})"
@@ -400,12 +437,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--no-launch", action="store_true", help="use an already running graph")
     p.add_argument("--params", type=Path, default=DEFAULT_PARAMS)
     p.add_argument("--max-frames", type=int, default=0)
+    p.add_argument("--loops", type=int, default=1, help="play the frames this many times (restamped), for load tests")
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
     p.add_argument("--json", action="store_true", help="print results.json instead of the tables")
     a = p.parse_args(own)
     out = a.out or Path(tempfile.mkdtemp(prefix="unpose_replay_"))
     cfg = ReplayConfig(a.bag, out, a.rate, a.models, not a.no_launch, a.composed, a.params, max_frames=a.max_frames,
-                       storage=a.storage, ros_args=tuple(ros_args))
+                       loops=a.loops, storage=a.storage, ros_args=tuple(ros_args))
     try:
         results = run_replay(cfg)
     except (UnposeError, OSError) as err:
