@@ -27,7 +27,7 @@ from unpose_core.backend import Backend, BackendConfig, BackendError, View
 from unpose_core.errors import UnposeError
 from unpose_core.gaussians.field import GaussianField
 from unpose_core.gaussians.mapping import Keyframe, MappingConfig, Mapper
-from unpose_core.geometry.pointcloud import backproject
+from unpose_core.geometry.pointcloud import backproject, pixels_in_view
 from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.prior.alignment import AlignmentConfig, AlignmentResult, align_prior
 from unpose_core.prior.interface import PriorInput
@@ -251,15 +251,7 @@ class ObjectSession:
             return w
         for kf_id in self.real_keyframes:
             kf = self.mapper.keyframe(kf_id)
-            T_co = np.linalg.inv(kf.T_object_camera)
-            X = points @ T_co[:3, :3].T + T_co[:3, 3]
-            z = X[:, 2]
-            ok = z > 1e-3
-            u = np.zeros(len(z), np.int64)
-            v = np.zeros(len(z), np.int64)
-            u[ok] = np.rint(X[ok, 0] * kf.intrinsics.fx / z[ok] + kf.intrinsics.cx)
-            v[ok] = np.rint(X[ok, 1] * kf.intrinsics.fy / z[ok] + kf.intrinsics.cy)
-            ok &= (u >= 0) & (u < kf.intrinsics.width) & (v >= 0) & (v < kf.intrinsics.height)
+            u, v, z, ok = pixels_in_view(points, kf.T_object_camera, kf.intrinsics)
             d = np.zeros(len(z))
             d[ok] = np.where(kf.mask[v[ok], u[ok]], kf.depth[v[ok], u[ok]], 0.0)
             w[ok & (d > 0) & (np.abs(z - d) < self.cfg.measured_tolerance_m)] = 1.0

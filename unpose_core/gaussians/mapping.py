@@ -25,6 +25,7 @@ from unpose_core.gaussians.errors import MappingError
 from unpose_core.gaussians.field import GaussianField, rgbd_to_gaussians
 from unpose_core.gaussians.losses import LossConfig, LossTerms, mapping_loss, surface_loss
 from unpose_core.gaussians.render import BackendName, get_backend, render
+from unpose_core.geometry.pointcloud import pixels_in_view
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
@@ -278,16 +279,7 @@ class Mapper:
             g = self.field.activated()
             means = g.means.detach().cpu().numpy().astype(np.float64)
             radii = g.radii.detach().cpu().numpy().astype(np.float64).reshape(-1)
-        T_co = np.linalg.inv(kf.T_object_camera)
-        X = means @ T_co[:3, :3].T + T_co[:3, 3]
-        z = X[:, 2]
-        intr = kf.intrinsics
-        front = z > self.config.render.near
-        u = np.full(len(z), -1, dtype=np.int64)
-        v = np.full(len(z), -1, dtype=np.int64)
-        u[front] = np.rint(X[front, 0] * intr.fx / z[front] + intr.cx).astype(np.int64)
-        v[front] = np.rint(X[front, 1] * intr.fy / z[front] + intr.cy).astype(np.int64)
-        inside = front & (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+        u, v, z, inside = pixels_in_view(means, kf.T_object_camera, kf.intrinsics, self.config.render.near)
         d = np.zeros(len(z))
         d[inside] = kf.depth[v[inside], u[inside]]
         seen_through = inside & (d > 0) & (z < d - np.maximum(tolerance_m, radius_sigmas * radii))

@@ -36,3 +36,18 @@ def rotation_angle_deg(R_a: FloatArray, R_b: FloatArray) -> float:
     """Angle of the rotation between two rotation matrices, degrees."""
     cos = (np.trace(R_a.T @ R_b) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def pixels_in_view(points_object: FloatArray, T_object_camera: npt.ArrayLike, intr: CameraIntrinsics,
+                   near: float = 1e-3) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], FloatArray,
+                                                npt.NDArray[np.bool_]]:
+    """Nearest pixel (u, v), camera depth z and an inside-the-image mask of object-frame points."""
+    X = transform(np.linalg.inv(np.asarray(T_object_camera, dtype=np.float64)), points_object)
+    z = X[:, 2]
+    ok = z > near
+    u = np.full(len(z), -1, dtype=np.int64)
+    v = np.full(len(z), -1, dtype=np.int64)
+    uv = project(X[ok], intr)
+    u[ok], v[ok] = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
+    ok &= (u >= 0) & (u < intr.width) & (v >= 0) & (v < intr.height)
+    return u, v, z, ok
