@@ -35,6 +35,8 @@ from unpose_core.tracking import ObjectModel, TrackerConfig, TrackingState, Trac
 from unpose_core.tracking.observation import clean_depth
 
 if TYPE_CHECKING:
+    from collections.abc import Iterable
+
     import numpy.typing as npt
 
     from unpose_core.interfaces import FloatArray, RgbdFrame
@@ -197,6 +199,13 @@ def viewing_direction(T_object_camera: FloatArray) -> FloatArray:
     return c / n if n > 0 else np.array([0.0, 0.0, -1.0])
 
 
+def is_new_side(T_object_camera: FloatArray, keyframe_poses: Iterable[FloatArray], min_angle_deg: float) -> bool:
+    """True when the camera sees the object at least ``min_angle_deg`` away from every keyframe's view."""
+    d = viewing_direction(T_object_camera)
+    cos_min = np.cos(np.radians(min_angle_deg))
+    return all(float(d @ viewing_direction(T)) < cos_min for T in keyframe_poses)
+
+
 class ObjectSession:
     """One object's model and pose state."""
 
@@ -325,9 +334,8 @@ class ObjectSession:
 
     def needs_keyframe(self, T_camera_object: FloatArray) -> bool:
         """True when the camera sees the object from a side no real keyframe has."""
-        d = viewing_direction(np.linalg.inv(T_camera_object))
-        cos_min = np.cos(np.radians(self.cfg.keyframe_min_angle_deg))
-        return all(float(d @ viewing_direction(T)) < cos_min for T in self.real_keyframes.values())
+        return is_new_side(np.linalg.inv(T_camera_object), self.real_keyframes.values(),
+                           self.cfg.keyframe_min_angle_deg)
 
     def add_keyframe(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray,
                      *, iterations: int | None = None) -> int:

@@ -33,7 +33,7 @@ from unpose_core.errors import UnposeError
 from unpose_core.gaussians.field import GaussianField
 from unpose_core.gaussians.mapping import Keyframe
 from unpose_core.io.errors import ImageError
-from unpose_core.session import SessionConfig, viewing_direction
+from unpose_core.session import SessionConfig, is_new_side
 from unpose_core.tracking import ObjectModel, Tracker, TrackingState, TrackResult
 from unpose_core.tracking.observation import clean_depth
 from unpose_ros import conversions as cv
@@ -264,9 +264,7 @@ class TrackingNode(UnposeNode):
                 return
             with self._lock:
                 real = [T for i, T in self._keyframe_poses.get(object_id, {}).items() if is_real_keyframe(i)]
-            cos_min = math.cos(math.radians(self.config.keyframe_min_angle_deg))
-            d = viewing_direction(T_oc)
-            if any(float(d @ viewing_direction(T)) >= cos_min for T in real):
+            if not is_new_side(T_oc, real, self.config.keyframe_min_angle_deg):
                 return
             track.last_candidate_ns = frame.stamp_ns
             pub, counter = self.candidates_pub, "keyframes.candidates"
