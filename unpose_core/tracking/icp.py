@@ -46,7 +46,7 @@ class ModelIcp:
         self.target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
         self.target.normals = o3d.utility.Vector3dVector(model.normals)
         self.diameter = max(model.diameter, 1e-3)
-        self.tree = cKDTree(model.points) if self.cfg.weighted else None
+        self.tree = cKDTree(model.points)  # weighted ICP, covariance and discrepancy share it
         self.weights = np.ones(len(model.points)) if model.weights is None else np.asarray(model.weights, np.float64)
 
     def refine(self, points_camera: FloatArray, T_camera_object: FloatArray) -> tuple[FloatArray, float, float]:
@@ -69,7 +69,6 @@ class ModelIcp:
 
     def _refine_weighted(self, Q: FloatArray, T_camera_object: FloatArray) -> tuple[FloatArray, float, float]:
         """Point-to-plane Gauss-Newton with Tukey weights times the model's point weights."""
-        assert self.tree is not None
         T_oc = np.linalg.inv(T_camera_object)
         P, N = self.model.points, self.model.normals
         fitness, rmse = 0.0, float("inf")
@@ -103,7 +102,7 @@ class ModelIcp:
         frame (``geometry_msgs/PoseWithCovariance``'s order); sigma^2 from the weighted residuals.
         Directions the surface does not constrain (a sphere's spin) come out large, as they should.
         """
-        tree = self.tree if self.tree is not None else cKDTree(self.model.points)
+        tree = self.tree
         dist = distance_m if distance_m is not None else max(self.cfg.distances[-1] * self.diameter,
                                                              self.cfg.min_distance_m)
         T_oc = np.linalg.inv(T_camera_object)
@@ -130,10 +129,11 @@ class ModelIcp:
 
     def discrepancy(self, points_camera: FloatArray, T_camera_object: FloatArray) -> float:
         """Median distance of the observed points to the posed model, metres (health signal b)."""
-        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_camera))
-        src.transform(np.linalg.inv(T_camera_object))
-        d = np.asarray(src.compute_point_cloud_distance(self.target))
-        return float(np.median(d)) if len(d) else float("inf")
+        if len(points_camera) == 0:
+            return float("inf")
+        T_oc = np.linalg.inv(T_camera_object)
+        d, _ = self.tree.query(points_camera @ T_oc[:3, :3].T + T_oc[:3, 3])
+        return float(np.median(d))
 
 
 def _exp_se3(x: FloatArray) -> FloatArray:

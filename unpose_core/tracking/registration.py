@@ -12,7 +12,7 @@
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -88,8 +88,9 @@ class Registrar:
         self.icp = ModelIcp(model, self.cfg.icp)
         self.quick_icp = ModelIcp(model, self.cfg.quick_icp)
         stride = max(1, len(model.points) // 1500)
-        self._coarse_model = type(model)(model.points[::stride], model.normals[::stride], model.colors[::stride],
-                                         model.version)
+        self._coarse_model = replace(model, points=model.points[::stride], normals=model.normals[::stride],
+                                     colors=model.colors[::stride],
+                                     weights=None if model.weights is None else model.weights[::stride])
 
     def hypotheses(self, obs: ObjectObservation) -> FloatArray:
         """(H, 4, 4) initial poses for ``obs``."""

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from unpose_core.tracking.errors import TrackingError
 from unpose_core.tracking.icp import IcpConfig, ModelIcp
@@ -62,8 +63,6 @@ class TrackerConfig:
 
 def _scaled_motion(V: FloatArray, s: float) -> FloatArray:
     """``V^s`` for a rigid motion, by scaling its rotation angle and translation."""
-    from scipy.spatial.transform import Rotation  # noqa: PLC0415
-
     out = np.eye(4)
     out[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(V[:3, :3]).as_rotvec() * s).as_matrix()
     out[:3, 3] = V[:3, 3] * s
