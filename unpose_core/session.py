@@ -53,12 +53,32 @@ class SessionError(UnposeError):
 
 
 @dataclass(frozen=True)
+class Wonder3DSettings:
+    """Where the Wonder3D prior's weights are and how it samples (``SessionConfig.prior = "wonder3d"``).
+
+    Local paths only; nothing is downloaded. Other options keep
+    :class:`~unpose_core.prior.wonder3d.config.Wonder3DConfig`'s defaults.
+    """
+
+    checkpoint: str = ""
+    """Local checkpoint folder (``wonder3d-v1.0`` layout: unet/, vae/, image_encoder/, ...)."""
+    laplace_path: str = ""
+    """Fitted last-layer Laplace posterior (safetensors), e.g. from ``unpose wonder3d --fit-laplace``."""
+    device: str = "auto"
+    """``auto`` (CUDA when present) or a torch device string."""
+    steps: int = 50
+    """DDIM steps."""
+
+
+@dataclass(frozen=True)
 class SessionConfig:
     """Everything one object's pipeline needs; the defaults run on a CPU."""
 
-    prior: Literal["embedded", "none"] = "embedded"
-    """Multi-view prior: the embedded geometric completion, or none (observation only). A custom
-    :class:`~unpose_core.prior.interface.MultiViewPrior` (e.g. Wonder3D) goes to :meth:`setup`."""
+    prior: Literal["embedded", "wonder3d", "none"] = "embedded"
+    """Multi-view prior: the embedded geometric completion, Wonder3D (see :attr:`wonder3d`), or none
+    (observation only). A custom :class:`~unpose_core.prior.interface.MultiViewPrior` goes to :meth:`setup`."""
+    wonder3d: Wonder3DSettings = field(default_factory=Wonder3DSettings)
+    """Weights and sampling of the Wonder3D prior (used when ``prior == "wonder3d"``)."""
     use_uncertainty: bool = True
     """Weight the prior's pixels by their certainty C; False = C = 1 (the paper's ablation)."""
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
@@ -124,9 +144,25 @@ def _default_object_frame(points: FloatArray) -> FloatArray:
 
 
 def make_prior(cfg: SessionConfig) -> MultiViewPrior | None:
-    """The configured prior backend (None = observation only)."""
+    """The configured prior backend (None = observation only).
+
+    Raises:
+        SessionError: On an unknown backend name.
+        CheckpointError: When the Wonder3D checkpoint or posterior path is not set or missing.
+
+    """
     if cfg.prior == "none":
         return None
+    if cfg.prior == "wonder3d":
+        from unpose_core.prior.wonder3d.adapter import Wonder3DMultiViewPrior  # noqa: PLC0415 - torch, diffusers
+        from unpose_core.prior.wonder3d.config import Wonder3DConfig  # noqa: PLC0415
+
+        w = cfg.wonder3d
+        return Wonder3DMultiViewPrior.from_paths(w.checkpoint, w.laplace_path,
+                                                 Wonder3DConfig(device=w.device, steps=w.steps, seed=cfg.seed))
+    if cfg.prior != "embedded":
+        msg = f"unknown prior backend {cfg.prior!r} (embedded, wonder3d or none)"
+        raise SessionError(msg)
     from unpose_core.prior.embedded import EmbeddedPriorConfig  # noqa: PLC0415
 
     return EmbeddedPriorConfig(seed=cfg.seed).setup()

@@ -4,6 +4,10 @@ In: colour, depth, camera_info, instance labels (synchronized, sensor-data QoS);
 (objects that already have a model, e.g. reloaded from disk, are not initialized again).
 Out (reliable, transient local): ``unpose/prior_views`` (PriorViews, ids 1..k) and ``unpose/keyframes``
 (the real first keyframe, id 0). Core call: :func:`unpose_core.session.build_initial_keyframes`.
+
+The prior backend is ``session.prior`` (``embedded`` | ``wonder3d`` | ``none``); Wonder3D reads
+``session.wonder3d.checkpoint``, ``.laplace_path``, ``.device`` and ``.steps`` (declared with the rest of
+:class:`~unpose_core.session.SessionConfig`) and fails at start, naming the path, when its weights are missing.
 """
 
 from __future__ import annotations
@@ -45,7 +49,12 @@ class PriorNode(UnposeNode):
         self.min_mask_px = self.param("min_mask_px", 1500, "smallest mask (pixels) worth initializing from")
         self.retry_s = self.param("retry_period_s", 1.0, "after a failed initialization, wait this long")
         self.camera_frame = self.param("camera_frame", "", "override of the images' frame_id")
-        self.prior = make_prior(self.config)
+        try:
+            self.prior = make_prior(self.config)
+        except UnposeError as err:
+            self.get_logger().fatal(f"cannot build the {self.config.prior} prior: {err}")
+            raise
+        self.get_logger().info(f"prior backend: {self.config.prior}")
         depth = self.param("history_depth", 32, "transient-local history of prior views and keyframes")
         self.views_pub = self.create_publisher(PriorViews, "unpose/prior_views", latched_qos(depth))
         self.keyframe_pub = self.create_publisher(KeyframeMsg, "unpose/keyframes", latched_qos(depth))

@@ -21,7 +21,12 @@
       reliable: false            # false = sensor-data QoS (best effort), as camera drivers publish
     session:
       seed: 0
-      prior: embedded            # embedded | none
+      prior: embedded            # embedded | wonder3d | none
+      wonder3d:                  # used when prior: wonder3d; local weights only, never downloaded
+        checkpoint: ""           # wonder3d-v1.0 folder (unet/, vae/, image_encoder/, feature_extractor/, scheduler/)
+        laplace_path: ""         # fitted last-layer Laplace posterior (safetensors; `unpose wonder3d --fit-laplace`)
+        device: auto             # auto (CUDA when present) | cpu | cuda | cuda:1 ...
+        steps: 50                # DDIM steps
       use_uncertainty: true
       init_iterations: 40
       keyframe_iterations: 20

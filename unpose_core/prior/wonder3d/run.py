@@ -11,7 +11,10 @@ x_0) and saves it to PATH before generating. The mask is a PNG (non-zero = objec
 ``--mask`` the image's alpha channel is used, else every non-white pixel. Writes into ``--out``:
 ``color_K.png``, ``normal_K.png`` (Wonder3D's encoding, input-view OpenGL frame), ``mask_K.png``,
 ``color_var_K.png`` / ``normal_var_K.png`` (variance / its maximum over the views, 16 bit),
-``input.png``, ``views.npz`` (every array of :class:`PriorViewsResult`) and ``summary.json``.
+``input.png``, ``views.npz`` (every array of :class:`PriorViewsResult`) and ``summary.json``; and
+the views' geometry from their normals (:mod:`.geometry`): ``depth_K.npy`` / ``depth_var_K.npy``
+(float32 depth along view K's axis and its variance, Wonder3D units, 0 = background) and ``fused.ply``
+(every view's points with colour in the input view's frame).
 """
 
 from __future__ import annotations
@@ -96,6 +99,25 @@ def write_views(result: PriorViewsResult, out: Path) -> None:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
 
 
+def write_geometry(result: PriorViewsResult, out: Path) -> None:
+    """Integrate the views' normals and write ``depth_K.npy``, ``depth_var_K.npy`` and ``fused.ply``."""
+    from unpose_core.gaussians.ply import _write  # noqa: PLC0415, PLC2701 - the one binary PLY writer
+    from unpose_core.prior.wonder3d.geometry import NormalIntegrationGeometry, fused_points  # noqa: PLC0415
+
+    geo = NormalIntegrationGeometry().compute(result)
+    out.mkdir(parents=True, exist_ok=True)
+    for k in range(geo.depth.shape[0]):
+        np.save(out / f"depth_{k}.npy", geo.depth[k])
+        np.save(out / f"depth_var_{k}.npy", geo.variance[k])
+    pts, view = fused_points(geo, result.T_input_view, result.ortho_extent)
+    cols = np.concatenate([result.colors[k][geo.masks[k]] for k in range(geo.masks.shape[0])])
+    assert len(cols) == len(view)  # noqa: S101 - fused_points walks the masks in the same order
+    _write(out / "fused.ply", [("x", "float", pts[:, 0]), ("y", "float", pts[:, 1]), ("z", "float", pts[:, 2]),
+                               ("red", "uchar", cols[:, 0]), ("green", "uchar", cols[:, 1]),
+                               ("blue", "uchar", cols[:, 2])])
+    log.info("geometry: %s", "; ".join(geo.notes))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; returns the exit status."""
     args = _parser().parse_args(argv)
@@ -115,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)  # noqa: TRY400 - the message is the diagnosis, no traceback needed
         return 1
     write_views(result, args.out)
+    write_geometry(result, args.out)
     log.info("wrote %s", args.out)
     return 0
 
