@@ -80,8 +80,11 @@ class FieldAdam:
             getattr(self.field, name).requires_grad_(requires_grad=True)
 
     @torch.no_grad()
-    def step(self) -> None:
-        """One Adam update from the ``.grad`` of the field's parameters, then clear the gradients."""
+    def step(self, lr_scale: float = 1.0) -> None:
+        """One Adam update from the ``.grad`` of the field's parameters, then clear the gradients.
+
+        ``lr_scale`` multiplies every learning rate for this step (annealing).
+        """
         if self._synced_num != self.field.num:
             self.sync()
         self.step_count += 1
@@ -96,5 +99,5 @@ class FieldAdam:
             st.m.mul_(b1).add_(g, alpha=1.0 - b1)
             st.v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
             denom = (st.v / bc2).sqrt_().add_(self.eps)
-            p.addcdiv_(st.m, denom, value=-lr / bc1)
+            p.addcdiv_(st.m, denom, value=-lr * lr_scale / bc1)
             p.grad = None

@@ -50,12 +50,15 @@ SUPERSAMPLING = 3
 class ReconSchedule:
     """How many mapping iterations a run gets."""
 
-    iterations_per_view: int = 20
+    iterations_per_view: int = 12
     """Adam steps after each added keyframe (over all keyframes so far)."""
-    final_iterations_per_view: int = 8
+    final_iterations_per_view: int = 16
     """Steps of the final pass over all keyframes, per keyframe."""
     min_final_iterations: int = 60
     """At least this many final steps (matters for 1 view)."""
+    final_lr_scale: float = 0.1
+    """The final pass anneals the learning rates from 1 to this factor (cracker box, 16 views:
+    25.3 -> 26.4 dB held-out masked PSNR at the same 448 steps as 20 per view + 8 per view at full rate)."""
 
 
 @dataclass(frozen=True)
@@ -134,7 +137,7 @@ def reconstruct(train: list[View], intr: CameraIntrinsics, cfg: MappingConfig,
         mapper.add_keyframe(Keyframe(v.color, v.depth, v.mask, intr, v.T_object_camera))
         mapper.optimize(schedule.iterations_per_view)
     final = max(schedule.final_iterations_per_view * len(train), schedule.min_final_iterations)
-    stats = mapper.optimize(final)
+    stats = mapper.optimize(final, final_lr_scale=schedule.final_lr_scale)
     log.info("mapped %d views: %d Gaussians, final loss %.4f -> %.4f", len(train), stats.num_gaussians,
              stats.first_loss, stats.last_loss)
     return mapper.field, time.perf_counter() - t0

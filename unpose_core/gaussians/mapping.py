@@ -219,12 +219,16 @@ class Mapper:
         full[kf.roi.slices] = sel.cpu().numpy()
         return self._add_gaussians(kf.source, full, self.config.densify_budget)
 
-    def optimize(self, iterations: int, window: int | None = None) -> MappingStats:
+    def optimize(self, iterations: int, window: int | None = None, *, final_lr_scale: float = 1.0) -> MappingStats:
         """Run ``iterations`` Adam steps, one keyframe per step, cycling over the newest ``window`` keyframes.
 
         Args:
             iterations: Number of optimisation steps (each renders one keyframe crop).
             window: Use only the newest ``window`` keyframes; None = all.
+            final_lr_scale: The learning rates decay exponentially over the call from 1 to this factor.
+                A final pass over all keyframes with 0.1 gains about 1 dB of held-out PSNR at the
+                same number of steps (3DGS anneals likewise): full steps keep fitting one keyframe at
+                the expense of the others, small ones settle on what all of them agree on.
 
         Returns:
             Loss and size summary.
@@ -238,11 +242,11 @@ class Mapper:
         losses: list[float] = []
         recent: dict[int, LossTerms] = {}
         pruned = 0
-        for _ in range(iterations):
+        for step in range(iterations):
             if not order:
                 order = [ids[i] for i in self._rng.permutation(len(ids))]
             kf_id = order.pop()
-            terms = self._step(self._keyframes[kf_id])
+            terms = self._step(self._keyframes[kf_id], final_lr_scale ** (step / max(iterations - 1, 1)))
             recent[kf_id] = terms
             losses.append(terms.total)
             self._iterations += 1
@@ -346,7 +350,7 @@ class Mapper:
             kf.pairs, kf.pairs_age, kf.pairs_version = out.pairs, 1, self.field.version
         return out
 
-    def _step(self, kf: _PreparedKeyframe) -> LossTerms:
+    def _step(self, kf: _PreparedKeyframe, lr_scale: float = 1.0) -> LossTerms:
         self._adam.requires_grad()
         out = self._render(kf, reuse=True)
         loss, terms = mapping_loss(out, kf.color, kf.depth, kf.mask, kf.certainty, self.config.loss, kf.depth_ref)
@@ -355,7 +359,7 @@ class Mapper:
                 self.field.means, kf.T_camera_object, kf.intrinsics, kf.depth, kf.mask, kf.certainty,
                 self.config.loss.surface_band_m, orthographic=kf.source.orthographic)
         torch.autograd.backward(loss)
-        self._adam.step()
+        self._adam.step(lr_scale)
         with torch.no_grad():
             self.field.colors.clamp_(0.0, 1.0)
         return terms
