@@ -153,6 +153,43 @@ def test_field_adam_moments_follow_appends_and_removals() -> None:
     assert field.colors.grad is None  # frozen parameters are untouched
 
 
+def test_learning_rate_scale_shrinks_the_step_and_optimize_anneals_it() -> None:
+    field = GaussianField.from_points(np.zeros((4, 3)), np.full((4, 3), 0.5), np.full(4, 1e-3), 0.5)
+    adam = FieldAdam(field, {"means": 0.1})
+    adam.requires_grad()
+    field.means.sum().backward()
+    adam.step(lr_scale=0.25)
+    assert torch.allclose(field.means, torch.full((4, 3), -0.025))
+    # Annealed to almost nothing, the last steps of a pass barely move the field.
+    mapper = MappingConfig(init_budget=2000, prune_every=0).setup()
+    mapper.add_keyframe(keyframe(0.0, 20.0))
+    mapper.optimize(5, final_lr_scale=1e-6)
+    before = mapper.field.means.detach().clone()
+    mapper.optimize(1, final_lr_scale=1.0)
+    full_step = float((mapper.field.means.detach() - before).abs().max())
+    before = mapper.field.means.detach().clone()
+    mapper.optimize(3, final_lr_scale=1e-6)  # steps at scales 1, 1e-3, 1e-6
+    mapper_tail = float((mapper.field.means.detach() - before).abs().max())
+    assert full_step > 0
+    assert mapper_tail < 2.0 * full_step
+
+
+def test_warp_reference_is_exact_on_its_own_views_and_lower_elsewhere() -> None:
+    from unpose_core.gaussians.bench_recon import View, warp_reference_psnr  # noqa: PLC0415
+
+    def view(azimuth: float, elevation: float) -> View:
+        T = look_at(eye(azimuth, elevation))
+        color, depth, mask = sphere_view(T)
+        return View(color, depth.astype(np.float32), mask, T)
+
+    train = [view(a, 20.0) for a in (0.0, 90.0, 180.0, 270.0)]
+    held_out = [view(45.0, 35.0)]
+    centre = np.zeros(3)
+    assert warp_reference_psnr(train, train, INTR, centre) > 60.0
+    warped = warp_reference_psnr(train, held_out, INTR, centre)
+    assert 15.0 < warped < 60.0
+
+
 def test_updated_keyframe_poses_are_used_and_unknown_ids_rejected() -> None:
     mapper = MappingConfig().setup()
     kf_id = mapper.add_keyframe(keyframe(0, 20))

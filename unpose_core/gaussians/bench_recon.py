@@ -10,6 +10,12 @@ Metrics: Chamfer distance (mean of both directions) and F-score at 5 mm between 
 Gaussians at least 50% opaque and 200k points sampled on the mesh; on held-out views PSNR inside the
 object mask and over the whole image (black background), and the L1 error of the silhouette-normalised
 rendered depth over the object's pixels.
+
+Reference: ``warp_psnr_mask_db`` is the masked PSNR of image-based rendering from the same training
+views, with exact geometry: every held-out object pixel takes the bilinearly sampled colour of the
+training view that sees its surface point (depth test) from the direction closest to the held-out
+camera. It tells how much of the texture the training images sample at all; a field that reaches
+it reproduces what the views hold, and beating it by much would need super-resolution.
 """
 
 from __future__ import annotations
@@ -84,6 +90,8 @@ class ReconResult:
     psnr_mask_db: float
     psnr_full_db: float
     depth_l1_mm: float
+    warp_psnr_mask_db: float
+    """Masked PSNR of the nearest-view warp reference (see the module docstring)."""
     coverage: float
     """Fraction of held-out object pixels with rendered silhouette > 0.5."""
     gaussians: int
@@ -128,6 +136,53 @@ def held_out_scores(field: GaussianField, views: list[View], intr: CameraIntrins
             float(np.mean(coverage)))
 
 
+def warp_reference_psnr(train: list[View], tests: list[View], intr: CameraIntrinsics, centre: FloatArray,
+                        depth_tolerance_m: float = 0.003) -> float:
+    """Mean masked PSNR of warping the best-placed visible training view into each held-out view."""
+    psnrs = []
+    for v in tests:
+        ys, xs = np.nonzero(v.mask & (v.depth > 0))
+        z = v.depth[ys, xs].astype(np.float64)
+        p_cam = np.stack([(xs - intr.cx) / intr.fx * z, (ys - intr.cy) / intr.fy * z, z], axis=1)
+        p_obj = p_cam @ v.T_object_camera[:3, :3].T + v.T_object_camera[:3, 3]
+        view_dir = _unit(v.T_object_camera[:3, 3] - centre)
+        best = np.full(len(z), -np.inf)
+        color = np.zeros((len(z), 3))
+        for t in train:
+            T_ct = np.linalg.inv(t.T_object_camera)
+            q = p_obj @ T_ct[:3, :3].T + T_ct[:3, 3]
+            u, w = q[:, 0] / q[:, 2] * intr.fx + intr.cx, q[:, 1] / q[:, 2] * intr.fy + intr.cy
+            ui, wi = np.rint(u).astype(int), np.rint(w).astype(int)
+            inside = (q[:, 2] > 0) & (ui >= 0) & (ui < intr.width) & (wi >= 0) & (wi < intr.height)
+            seen = np.zeros(len(z))
+            seen[inside] = t.depth[wi[inside], ui[inside]]
+            closeness = float(_unit(t.T_object_camera[:3, 3] - centre) @ view_dir)
+            use = inside & (np.abs(seen - q[:, 2]) < depth_tolerance_m) & (closeness > best)
+            if use.any():
+                color[use] = _bilinear(t.color, u[use], w[use])
+                best[use] = closeness
+        found = np.isfinite(best)
+        err2 = ((color[found] - v.color[ys, xs][found]) / 255.0) ** 2
+        psnrs.append(-10 * np.log10(max(float(err2.mean()), 1e-12)) if found.any() else 0.0)
+    return float(np.mean(psnrs))
+
+
+def _unit(x: FloatArray) -> FloatArray:
+    return np.asarray(x / np.linalg.norm(x), dtype=np.float64)
+
+
+def _bilinear(image: np.ndarray, u: FloatArray, v: FloatArray) -> FloatArray:
+    """(N, 3) colours of ``image`` at sub-pixel (u, v), edges clamped."""
+    h, w = image.shape[:2]
+    u, v = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
+    u0, v0 = np.minimum(np.floor(u).astype(int), w - 2), np.minimum(np.floor(v).astype(int), h - 2)
+    fu, fv = (u - u0)[:, None], (v - v0)[:, None]
+    img = image.astype(np.float64)
+    top = img[v0, u0] * (1 - fu) + img[v0, u0 + 1] * fu
+    bottom = img[v0 + 1, u0] * (1 - fu) + img[v0 + 1, u0 + 1] * fu
+    return np.asarray(top * (1 - fv) + bottom * fv, dtype=np.float64)
+
+
 def reconstruct(train: list[View], intr: CameraIntrinsics, cfg: MappingConfig,
                 schedule: ReconSchedule) -> tuple[GaussianField, float]:
     """Map the views in order; returns the field and the mapping wall time (s)."""
@@ -159,8 +214,10 @@ def run_object(mesh_path: Path, view_counts: list[int], *, held_out: int = 4, se
         points, _ = field.point_cloud(0.5)
         score = reconstruction_score(points, gt_points, threshold_m=0.005)
         psnr_mask, psnr_full, depth_l1, coverage = held_out_scores(field, tests, intr, cfg)
+        centre = 0.5 * (mesh.vertices.max(axis=0) + mesh.vertices.min(axis=0))
+        warp = warp_reference_psnr(train, tests, intr, centre)
         result = ReconResult(name, n, score.chamfer_mm, score.accuracy_mm, score.completeness_mm, score.fscore,
-                             psnr_mask, psnr_full, depth_l1 * 1e3, coverage, field.num, seconds)
+                             psnr_mask, psnr_full, depth_l1 * 1e3, warp, coverage, field.num, seconds)
         log.info("%s", result)
         results.append(result)
     return results
