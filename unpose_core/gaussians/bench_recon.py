@@ -14,7 +14,8 @@ rendered depth over the object's pixels.
 Reference: ``warp_psnr_mask_db`` is the masked PSNR of image-based rendering from the same training
 views, with exact geometry: every held-out object pixel takes the bilinearly sampled colour of the
 training view that sees its surface point (depth test) from the direction closest to the held-out
-camera. It tells how much of the texture the training images sample at all; a field that reaches
+camera; pixels no training view sees are left out (so with few views it scores only the seen part).
+It tells how much of the texture the training images sample at all; a field that reaches
 it reproduces what the views hold, and beating it by much would need super-resolution.
 """
 
