@@ -81,6 +81,34 @@ def test_the_true_pose_outscores_perturbed_ones(mesh: TexturedMesh, model: Objec
     assert s.score[0] > s.score[1:].max()
 
 
+def test_measured_surface_wins_over_a_mirrored_guess_of_it(mesh: TexturedMesh, model: ObjectModel) -> None:
+    """A prior that completes the hidden side as a copy of the seen one must not win the tie."""
+    from unpose_core.tracking.scoring import ScoringConfig  # noqa: PLC0415
+
+    T = random_pose(4)
+    frame, mask = view(mesh, T)
+    obs = observe(frame, mask)
+    # Measured: the model points facing the camera at T. Guessed: the same points turned by F, a
+    # half turn about the object's y axis, so that the pose T F^-1 shows the guess where T shows them.
+    R, t = T[:3, :3], T[:3, 3]
+    facing = ((model.normals @ R.T) * (model.points @ R.T + t)).sum(axis=1) < 0
+    seen_p, seen_n = model.points[facing], model.normals[facing]
+    F = np.eye(4)
+    F[:3, :3] = Rotation.from_euler("y", 180.0, degrees=True).as_matrix()
+    F[:3, 3] = seen_p.mean(axis=0) - F[:3, :3] @ seen_p.mean(axis=0)
+    mirrored = ObjectModel(np.concatenate([seen_p, seen_p @ F[:3, :3].T + F[:3, 3]]),
+                           np.concatenate([seen_n, seen_n @ F[:3, :3].T]),
+                           np.concatenate([model.colors[facing]] * 2), 0,
+                           np.concatenate([np.ones(len(seen_p)), np.full(len(seen_p), 0.05)]))
+    poses = np.stack([T, T @ np.linalg.inv(F)])
+    plain = score_poses(mirrored, poses, obs, fine=True)
+    assert abs(plain.score[0] - plain.score[1]) < 0.05  # geometry and colour alone cannot tell them apart
+    assert np.allclose(plain.ranking, plain.score)
+    ranked = score_poses(mirrored, poses, obs, fine=True, cfg=ScoringConfig(unmeasured_credit=0.5))
+    assert np.allclose(ranked.score, plain.score)
+    assert ranked.ranking[0] > ranked.ranking[1] + 0.2
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_registration_recovers_a_random_pose(mesh: TexturedMesh, model: ObjectModel, seed: int) -> None:
     T = random_pose(seed)

@@ -105,7 +105,7 @@ class Registrar:
 
     def _distinct_best(self, T: FloatArray, scores: Scores) -> list[int]:
         picked: list[int] = []
-        for i in np.argsort(-scores.score):
+        for i in np.argsort(-scores.ranking):
             if all(rotation_angle_deg(T[i, :3, :3], T[j, :3, :3]) > self.cfg.distinct_deg for j in picked):
                 picked.append(int(i))
             if len(picked) >= self.cfg.refine_top_k:
@@ -127,7 +127,7 @@ class Registrar:
             refined.append(T1)
             fitness.append(fit)
         fine = score_poses(self.model, np.stack(refined), obs, fine=True, cfg=self.cfg.scoring)
-        best = int(np.argmax(fine.score))
+        best = int(np.argmax(fine.ranking))
         return Registration(refined[best], float(fine.score[best]), float(fine.inlier_ratio[best]),
                             float(fine.violation_ratio[best]), fitness[best], len(T) + len(guesses),
                             time.perf_counter() - t0)

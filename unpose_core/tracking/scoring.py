@@ -39,6 +39,14 @@ class ScoringConfig:
     """A cell's colours agree when their mean-removed difference (mean over RGB, in [0, 1]) is below this."""
     max_points: int = 6000
     """Model points used per hypothesis (evenly strided)."""
+    unmeasured_credit: float = 1.0
+    """For ranking hypotheses, a cell explained by model points that no real keyframe measured (the
+    prior's guesses, ``ObjectModel.weights`` < 1) counts this much instead of 1. A completed hidden
+    side that mirrors the seen one explains a view as well as the measured side does, so a pose
+    flipped onto the guess ties with the right one; below 1 the measured side wins such ties. That
+    pays when the camera keeps seeing the side it first saw (LM-O, one reference: 0.5 lifts ADD AUC
+    from 55.5 to 67.9) and costs when it circles the object (synthetic orbits: 81.6 -> 60.6, the
+    hidden side is then often the one in view), so the default is 1."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +61,8 @@ class Scores:
     """(H,) weighted free-space violations / observed object cells."""
     color_error: FloatArray
     """(H,) mean-removed colour error of the explained cells in [0, 1]."""
+    ranking: FloatArray
+    """(H,) ``score`` with unmeasured cells credited ``unmeasured_credit`` (registration ranks by it)."""
 
 
 def depth_tolerance(model: ObjectModel, cfg: ScoringConfig) -> float:
@@ -63,11 +73,13 @@ def depth_tolerance(model: ObjectModel, cfg: ScoringConfig) -> float:
 
 def _zbuffer(model: ObjectModel, R: torch.Tensor, t: torch.Tensor, obs: ObjectObservation, grid: GridView,
              max_points: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """(H, G, G) nearest depth (inf = empty) and (H, G, G, 3) colour of the winning points."""
+    """(H, G, G) nearest depth (inf = empty) and (H, G, G, 4) colour and trust weight of the winning points."""
     stride = max(1, len(model.points) // max_points)
     P = torch.as_tensor(model.points[::stride], dtype=torch.float32)
     N = torch.as_tensor(model.normals[::stride], dtype=torch.float32)
-    C = torch.as_tensor(model.colors[::stride], dtype=torch.float32) / 255.0
+    trust = np.ones(len(P)) if model.weights is None else np.minimum(model.weights[::stride], 1.0)
+    C = torch.cat([torch.as_tensor(model.colors[::stride], dtype=torch.float32) / 255.0,
+                   torch.as_tensor(trust, dtype=torch.float32)[:, None]], dim=1)
     X = torch.einsum("hij,mj->hmi", R, P) + t[:, None, :]  # (H, M, 3) camera frame
     n_cam = torch.einsum("hij,mj->hmi", R, N)
     facing = (n_cam * X).sum(-1) < 0.0
@@ -87,13 +99,13 @@ def _zbuffer(model: ObjectModel, R: torch.Tensor, t: torch.Tensor, obs: ObjectOb
     zbuf = torch.full((H * G * G,), float("inf"))
     zbuf.scatter_reduce_(0, flat, zs, reduce="amin")
     win = zs <= zbuf[flat] + 1e-6
-    col = torch.zeros((H * G * G, 3))
+    col = torch.zeros((H * G * G, 4))
     cnt = torch.zeros(H * G * G)
     col.index_add_(0, flat[win], C[None].expand(H, -1, -1)[ok][win])
     cnt.index_add_(0, flat[win], torch.ones(int(win.sum())))
     col = col / cnt.clamp_min(1.0)[:, None]
     zbuf = zbuf.view(H, G, G)
-    col = col.view(H, G, G, 3)
+    col = col.view(H, G, G, 4)
     # Close single-cell gaps between samples (not the outline: a cell needs 5 of 8 occupied neighbours).
     occ = torch.isfinite(zbuf).float()
     neighbours = F.avg_pool2d(occ[:, None], 3, 1, 1, count_include_pad=True)[:, 0] * 9.0 - occ
@@ -122,7 +134,8 @@ def score_poses(model: ObjectModel, T_camera_object: FloatArray, obs: ObjectObse
         for k in range(0, len(T), chunk):
             R = torch.as_tensor(T[k:k + chunk, :3, :3], dtype=torch.float32)
             t = torch.as_tensor(T[k:k + chunk, :3, 3], dtype=torch.float32)
-            z_r, c_r = _zbuffer(model, R, t, obs, grid, cfg.max_points)
+            z_r, c_w = _zbuffer(model, R, t, obs, grid, cfg.max_points)
+            c_r, trust = c_w[..., :3], c_w[..., 3]
             occ = torch.isfinite(z_r)
             explained = occ & m_o & ((z_r - z_o).abs() < tol)
             in_front = occ & (z_o > 0) & (z_r < z_o - tol)
@@ -138,7 +151,11 @@ def score_poses(model: ObjectModel, T_camera_object: FloatArray, obs: ObjectObse
             cell_err = diff.mean(-1)
             color_err = (cell_err.sum((1, 2)) / denom[:, 0]).clamp(0, 1)
             color_inliers = ((cell_err < cfg.color_tol) & explained).float().sum((1, 2)) / n_exp.clamp_min(1.0)
-            score = n_exp / (n_obs + violations) * (1.0 - cfg.color_weight + cfg.color_weight * color_inliers)
-            parts.append((score, n_exp / n_obs, violations / n_obs, color_err))
+            colour_factor = 1.0 - cfg.color_weight + cfg.color_weight * color_inliers
+            score = n_exp / (n_obs + violations) * colour_factor
+            measured = trust >= 1.0 - 1e-6
+            credit = torch.where(measured, 1.0, cfg.unmeasured_credit) * explained.float()
+            ranking = credit.sum((1, 2)) / (n_obs + violations) * colour_factor
+            parts.append((score, n_exp / n_obs, violations / n_obs, color_err, ranking))
     cat = [torch.cat(p).double().numpy() for p in zip(*parts, strict=True)]
     return Scores(*cat)
