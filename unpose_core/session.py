@@ -68,6 +68,9 @@ class Wonder3DSettings:
     """``auto`` (CUDA when present) or a torch device string."""
     steps: int = 50
     """DDIM steps."""
+    vggt_checkpoint: str = ""
+    """Local VGGT checkpoint (``model.safetensors`` / ``model.pt`` or its folder) for the views' geometry;
+    empty = geometry from the normal maps."""
 
 
 @dataclass(frozen=True)
@@ -148,7 +151,7 @@ def make_prior(cfg: SessionConfig) -> MultiViewPrior | None:
 
     Raises:
         SessionError: On an unknown backend name.
-        CheckpointError: When the Wonder3D checkpoint or posterior path is not set or missing.
+        CheckpointError: When the Wonder3D checkpoint, posterior or VGGT path is not set or missing.
 
     """
     if cfg.prior == "none":
@@ -159,7 +162,8 @@ def make_prior(cfg: SessionConfig) -> MultiViewPrior | None:
 
         w = cfg.wonder3d
         return Wonder3DMultiViewPrior.from_paths(w.checkpoint, w.laplace_path,
-                                                 Wonder3DConfig(device=w.device, steps=w.steps, seed=cfg.seed))
+                                                 Wonder3DConfig(device=w.device, steps=w.steps, seed=cfg.seed),
+                                                 vggt_checkpoint=w.vggt_checkpoint)
     if cfg.prior != "embedded":
         msg = f"unknown prior backend {cfg.prior!r} (embedded, wonder3d or none)"
         raise SessionError(msg)

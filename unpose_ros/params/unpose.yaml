@@ -27,6 +27,7 @@
         laplace_path: ""         # fitted last-layer Laplace posterior (safetensors; `unpose wonder3d --fit-laplace`)
         device: auto             # auto (CUDA when present) | cpu | cuda | cuda:1 ...
         steps: 50                # DDIM steps
+        vggt_checkpoint: ""      # local VGGT-1B weights (model.safetensors/model.pt or its folder) for the views' geometry; "" = from the normal maps
       use_uncertainty: true
       init_iterations: 40
       keyframe_iterations: 20

@@ -91,13 +91,22 @@ class Wonder3DMultiViewPrior:
 
     @classmethod
     def from_paths(cls, checkpoint: Path | str, laplace_path: Path | str, cfg: Wonder3DConfig | None = None,
-                   geometry: ViewGeometrySource | None = None) -> Wonder3DMultiViewPrior:
+                   geometry: ViewGeometrySource | None = None,
+                   vggt_checkpoint: Path | str = "") -> Wonder3DMultiViewPrior:
         """Load a local checkpoint folder and a fitted posterior (nothing is downloaded).
+
+        ``vggt_checkpoint`` (when ``geometry`` is None): local VGGT weights, whose depth then gives the
+        views' geometry (:class:`~unpose_core.prior.vggt.VggtGeometry`, on ``cfg.device``); empty =
+        normal integration.
 
         Raises:
             CheckpointError: Naming the path that is not set or does not exist.
 
         """
+        if geometry is None and str(vggt_checkpoint):
+            from unpose_core.prior.vggt.checkpoint import weights_file  # noqa: PLC0415 - torch
+
+            weights_file(vggt_checkpoint)  # a missing path fails before the slow Wonder3D load
         if not str(checkpoint):
             msg = "the Wonder3D prior needs a local checkpoint folder (wonder3d-v1.0 layout); none is set"
             raise CheckpointError(msg)
@@ -115,7 +124,12 @@ class Wonder3DMultiViewPrior:
         from unpose_core.prior.wonder3d.prior import Wonder3DPrior  # noqa: PLC0415 - torch, diffusers
 
         cfg = replace(cfg or Wonder3DConfig(), checkpoint=str(root), laplace_path=str(lap))
-        return cls(Wonder3DPrior.from_pretrained(root, cfg), geometry)
+        prior = Wonder3DPrior.from_pretrained(root, cfg)
+        if geometry is None and str(vggt_checkpoint):
+            from unpose_core.prior.vggt import VggtGeometry, VggtGeometryConfig  # noqa: PLC0415 - torch
+
+            geometry = VggtGeometry(config=VggtGeometryConfig(checkpoint=str(vggt_checkpoint), device=cfg.device))
+        return cls(prior, geometry)
 
     # -- MultiViewPrior -----------------------------------------------------------------------------------
 
