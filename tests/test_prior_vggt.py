@@ -295,3 +295,13 @@ def test_the_adapter_takes_its_geometry_from_vggt_when_a_checkpoint_is_set(tiny_
     assert r.backend == "wonder3d" and len(r.views) == 6  # noqa: PT018
     for v in r.views:
         assert np.isfinite(v.depth).all() and (v.variance >= 0).all()  # noqa: PT018
+
+
+def test_wonder3d_command_rejects_a_missing_vggt_checkpoint_before_sampling(tmp_path: Path) -> None:
+    from unpose_core.prior.wonder3d.run import main as run_main  # noqa: PLC0415
+
+    argv = ["--checkpoint", str(tmp_path / "no_wonder3d"), "--image", str(tmp_path / "no.png"),
+            "--laplace", str(tmp_path / "no.safetensors"), "--out", str(tmp_path / "out"),
+            "--vggt", str(tmp_path / "no_vggt")]
+    assert run_main(argv) == 1
+    assert not (tmp_path / "out").exists()

@@ -36,6 +36,7 @@ from unpose_core.prior.wonder3d.config import Wonder3DConfig
 from unpose_core.prior.wonder3d.fitting import Wonder3DFittingSample
 
 if TYPE_CHECKING:
+    from unpose_core.prior.wonder3d.geometry import ViewGeometrySource
     from unpose_core.prior.wonder3d.result import PriorViewsResult
 
 log = logging.getLogger(__name__)
@@ -59,6 +60,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--dtype", default="auto", choices=["auto", "float32", "float16", "bfloat16"])
     p.add_argument("--resolution", type=int, default=256)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--vggt", type=Path, help="local VGGT checkpoint: view geometry from VGGT, not the normal maps")
     return p
 
 
@@ -99,12 +101,13 @@ def write_views(result: PriorViewsResult, out: Path) -> None:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
 
 
-def write_geometry(result: PriorViewsResult, out: Path) -> None:
-    """Integrate the views' normals and write ``depth_K.npy``, ``depth_var_K.npy`` and ``fused.ply``."""
+def write_geometry(result: PriorViewsResult, out: Path, source: ViewGeometrySource | None = None) -> None:
+    """Give the views geometry (default: normal integration) and write ``depth_K.npy``, ``depth_var_K.npy``
+    and ``fused.ply``."""
     from unpose_core.gaussians.ply import _write  # noqa: PLC0415, PLC2701 - the one binary PLY writer
     from unpose_core.prior.wonder3d.geometry import NormalIntegrationGeometry, fused_points  # noqa: PLC0415
 
-    geo = NormalIntegrationGeometry().compute(result)
+    geo = (source or NormalIntegrationGeometry()).compute(result)
     out.mkdir(parents=True, exist_ok=True)
     for k in range(geo.depth.shape[0]):
         np.save(out / f"depth_{k}.npy", geo.depth[k])
@@ -126,7 +129,12 @@ def main(argv: list[str] | None = None) -> int:
                          steps=args.steps, mc_samples=args.mc_samples, decode_samples=args.decode_samples,
                          guidance_scale=args.guidance, device=args.device, dtype=args.dtype,
                          resolution=args.resolution, seed=args.seed, progress=True)
+    source: ViewGeometrySource | None = None
     try:
+        if args.vggt:  # loaded first, so that a wrong path fails before minutes of sampling
+            from unpose_core.prior.vggt import VggtGeometry, VggtGeometryConfig  # noqa: PLC0415
+
+            source = VggtGeometry(config=VggtGeometryConfig(checkpoint=str(args.vggt), device=args.device))
         rgb, mask = read_crop(args.image, args.mask)
         prior = cfg.setup()
         if args.fit_laplace:
@@ -137,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", exc)  # noqa: TRY400 - the message is the diagnosis, no traceback needed
         return 1
     write_views(result, args.out)
-    write_geometry(result, args.out)
+    write_geometry(result, args.out, source)
     log.info("wrote %s", args.out)
     return 0
 
