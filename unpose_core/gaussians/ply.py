@@ -58,9 +58,14 @@ def write_gaussian_ply(field: GaussianField, path: Path | str) -> None:
     _write(path, cols)
 
 
+def write_colored_points_ply(path: Path | str, points: np.ndarray, colors: np.ndarray) -> None:
+    """Write (N, 3) points with (N, 3) uint8 RGB as a binary PLY."""
+    _write(path, [("x", "float", points[:, 0]), ("y", "float", points[:, 1]), ("z", "float", points[:, 2]),
+                  ("red", "uchar", colors[:, 0]), ("green", "uchar", colors[:, 1]), ("blue", "uchar", colors[:, 2])])
+
+
 def write_point_cloud_ply(field: GaussianField, path: Path | str, min_opacity: float = 0.5) -> int:
     """Write the centres of the Gaussians at least ``min_opacity`` opaque with RGB; returns the count."""
     points, colors = field.point_cloud(min_opacity)
-    _write(path, [("x", "float", points[:, 0]), ("y", "float", points[:, 1]), ("z", "float", points[:, 2]),
-                  ("red", "uchar", colors[:, 0]), ("green", "uchar", colors[:, 1]), ("blue", "uchar", colors[:, 2])])
+    write_colored_points_ply(path, points, colors)
     return len(points)

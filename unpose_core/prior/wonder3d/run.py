@@ -104,7 +104,7 @@ def write_views(result: PriorViewsResult, out: Path) -> None:
 def write_geometry(result: PriorViewsResult, out: Path, source: ViewGeometrySource | None = None) -> None:
     """Give the views geometry (default: normal integration) and write ``depth_K.npy``, ``depth_var_K.npy``
     and ``fused.ply``."""
-    from unpose_core.gaussians.ply import _write  # noqa: PLC0415, PLC2701 - the one binary PLY writer
+    from unpose_core.gaussians.ply import write_colored_points_ply  # noqa: PLC0415
     from unpose_core.prior.wonder3d.geometry import NormalIntegrationGeometry, fused_points  # noqa: PLC0415
 
     geo = (source or NormalIntegrationGeometry()).compute(result)
@@ -115,9 +115,7 @@ def write_geometry(result: PriorViewsResult, out: Path, source: ViewGeometrySour
     pts, view = fused_points(geo, result.T_input_view, result.ortho_extent)
     cols = np.concatenate([result.colors[k][geo.masks[k]] for k in range(geo.masks.shape[0])])
     assert len(cols) == len(view)  # noqa: S101 - fused_points walks the masks in the same order
-    _write(out / "fused.ply", [("x", "float", pts[:, 0]), ("y", "float", pts[:, 1]), ("z", "float", pts[:, 2]),
-                               ("red", "uchar", cols[:, 0]), ("green", "uchar", cols[:, 1]),
-                               ("blue", "uchar", cols[:, 2])])
+    write_colored_points_ply(out / "fused.ply", pts, cols)
     log.info("geometry: %s", "; ".join(geo.notes))
 
 
