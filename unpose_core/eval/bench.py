@@ -32,6 +32,7 @@ from unpose_core.eval.protocol import (
 )
 from unpose_core.geometry.pointcloud import rotation_angle_deg
 from unpose_core.io.bop import BopScene, ModelInfo, load_models_info
+from unpose_core.config_overrides import OverrideError, apply_overrides
 from unpose_core.io.errors import DatasetError
 from unpose_core.sim.mesh import TexturedMesh, load_mesh
 
@@ -61,6 +62,8 @@ class BenchConfig:
     """Cap on test frames per run (0 = no cap)."""
     seed: int = 0
     overlays: int = 3
+    options: tuple[str, ...] = ()
+    """``NAME=VALUE`` overrides of the method's configuration (``--set``)."""
 
 
 @dataclass(frozen=True)
@@ -132,7 +135,7 @@ def summarize(frames: list[dict[str, Any]], diameter: float) -> dict[str, float]
 def run_one(cfg: BenchConfig, seq: ObjectSequence, gt: GroundTruthModel, n_views: int, setting: Setting,
             progress: tqdm) -> dict[str, Any]:
     """Reconstruct from N references in one setting, then estimate and score the test frames."""
-    method = method_registry()[cfg.method](cfg.seed)
+    method = method_registry()[cfg.method](cfg.seed, cfg.options)
     refs = select_references(seq, n_views)
     odometry = noisy_odometry(seq, cfg.seed) if setting == "estimated" and cfg.odometry else None
     views = reference_views(seq, refs, setting, odometry)
@@ -168,6 +171,13 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
     if cfg.method not in method_registry():
         msg = f"unknown method {cfg.method!r}; available: {sorted(method_registry())}"
         raise DatasetError(msg)
+    if cfg.options:  # check the overrides now, not after the data has loaded
+        from unpose_core.eval.unpose_method import UnposeMethodConfig  # noqa: PLC0415
+
+        if not cfg.method.startswith("unpose"):
+            msg = f"method {cfg.method!r} has no settings to override (got {list(cfg.options)})"
+            raise OverrideError(msg)
+        apply_overrides(UnposeMethodConfig(), cfg.options)
     jobs = []
     scene_dirs = _scene_dirs(cfg.dataset, cfg.scenes)
     for scene_dir in scene_dirs:
@@ -197,7 +207,7 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
         for seq, gt, n, setting, _ in plan:
             bar.set_postfix_str(f"obj {seq.object_id} N={n} {setting}")
             runs.append(run_one(cfg, seq, gt, n, setting, bar))
-    return {"method": cfg.method, "dataset": str(cfg.dataset), "config": {k: str(v) for k, v in asdict(cfg).items()},
+    return {"method": cfg.method, "dataset": str(cfg.dataset), "options": list(cfg.options), "config": {k: str(v) for k, v in asdict(cfg).items()},
             "gt_surface_density_per_cm2": GT_SURFACE_DENSITY_PER_CM2, "fscore_threshold_mm": 5.0,
             "wall_seconds": time.perf_counter() - started, "runs": runs}
 
@@ -216,13 +226,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-test-frames", type=int, default=0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--set", dest="options", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a setting of an unpose method, e.g. session.prior=wonder3d "
+                        "or session.tracker.registration.scoring.unmeasured_credit=0.5 (repeatable)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = BenchConfig(args.method, args.dataset, args.out, tuple(args.objects), tuple(args.scenes), tuple(args.views),
-                      tuple(args.settings), not args.no_odometry, args.test_stride, args.max_test_frames, args.seed)
+                      tuple(args.settings), not args.no_odometry, args.test_stride, args.max_test_frames, args.seed,
+                      options=tuple(args.options))
     try:
         results = run_bench(cfg)
-    except DatasetError as err:
+    except (DatasetError, OverrideError) as err:
         print(f"unpose bench: {err}")  # noqa: T201
         return 2
     from unpose_core.eval.report import write_report  # noqa: PLC0415 - matplotlib only when reporting

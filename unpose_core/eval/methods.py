@@ -43,15 +43,27 @@ class PoseMethod(Protocol):
         ...
 
 
-MethodFactory = Callable[[int], PoseMethod]
-"""Builds a fresh method for one (object, N, setting) run, given a seed."""
+MethodFactory = Callable[[int, Sequence[str]], PoseMethod]
+"""Builds a fresh method for one (object, N, setting) run, given a seed and ``NAME=VALUE`` overrides of
+its configuration (:func:`unpose_core.config_overrides.apply_overrides`; a method without options
+rejects any)."""
+
+
+def _baseline(seed: int, options: Sequence[str] = ()) -> PoseMethod:
+    from unpose_core.eval.baseline import ObservedPointsBaseline  # noqa: PLC0415
+
+    if options:
+        from unpose_core.config_overrides import OverrideError  # noqa: PLC0415
+
+        msg = f"the baseline has no settings to override (got {list(options)})"
+        raise OverrideError(msg)
+    return ObservedPointsBaseline(seed=seed)
 
 
 def method_registry() -> dict[str, MethodFactory]:
     """Name -> factory of every available method (imports are lazy so heavy methods cost nothing here)."""
-    from unpose_core.eval.baseline import ObservedPointsBaseline  # noqa: PLC0415
     from unpose_core.eval.unpose_method import factories  # noqa: PLC0415
 
-    registry: dict[str, MethodFactory] = {"baseline": lambda seed: ObservedPointsBaseline(seed=seed)}
+    registry: dict[str, MethodFactory] = {"baseline": _baseline}
     registry.update(factories())  # type: ignore[arg-type]
     return registry

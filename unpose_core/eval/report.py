@@ -132,8 +132,10 @@ def write_report(results: dict[str, Any], out: Path, overlays: int = 3) -> str:
     """Write results.md, curves.png and overlays; returns the Markdown table."""
     table = markdown_table(results)
     summary = summary_table(results)
-    (out / "results.md").write_text(f"# {results['method']} on {results['dataset']}\n\n"
-                                    f"## Mean over objects\n\n{summary}\n\n## Per object\n\n{table}\n")
+    options = results.get("options") or []
+    settings = "".join(f"\n- `{o}`" for o in options)
+    header = f"# {results['method']} on {results['dataset']}\n\n" + (f"Overrides:{settings}\n\n" if options else "")
+    (out / "results.md").write_text(header + f"## Mean over objects\n\n{summary}\n\n## Per object\n\n{table}\n")
     plot_curves(results, out / "curves.png")
     draw_overlays(results, out, overlays)
     return table

@@ -18,6 +18,7 @@ import numpy as np
 from unpose_core.eval.methods import PoseResult, Reconstruction
 from unpose_core.eval.protocol import Observation, ReferenceView
 from unpose_core.geometry.pointcloud import rotation_angle_deg
+from unpose_core.config_overrides import apply_overrides
 from unpose_core.session import SessionConfig
 from unpose_core.tracking import TrackingState
 
@@ -109,14 +110,19 @@ class UnposeMethod:
 
 
 def factories() -> dict[str, object]:
-    """Name -> factory(seed) of the method and its ablations."""
+    """Name -> factory(seed, overrides) of the method and its ablations.
+
+    Overrides name fields of :class:`UnposeMethodConfig`, e.g. ``session.prior=wonder3d``.
+    """
     base = UnposeMethodConfig()
-    no_unc = replace(base, session=replace(base.session, use_uncertainty=False))
-    no_prior = replace(base, session=replace(base.session, prior="none"))
-    no_ba = replace(base, session=replace(base.session, use_backend=False))
-    return {
-        "unpose": lambda seed: UnposeMethod("unpose", seed, base),
-        "unpose-no-uncertainty": lambda seed: UnposeMethod("unpose-no-uncertainty", seed, no_unc),
-        "unpose-no-prior": lambda seed: UnposeMethod("unpose-no-prior", seed, no_prior),
-        "unpose-no-ba": lambda seed: UnposeMethod("unpose-no-ba", seed, no_ba),
+    variants = {
+        "unpose": base,
+        "unpose-no-uncertainty": replace(base, session=replace(base.session, use_uncertainty=False)),
+        "unpose-no-prior": replace(base, session=replace(base.session, prior="none")),
+        "unpose-no-ba": replace(base, session=replace(base.session, use_backend=False)),
     }
+
+    def factory(name: str, cfg: UnposeMethodConfig) -> object:
+        return lambda seed, options=(): UnposeMethod(name, seed, apply_overrides(cfg, options))
+
+    return {name: factory(name, cfg) for name, cfg in variants.items()}

@@ -1,0 +1,62 @@
+"""``NAME=VALUE`` overrides of nested configs, and ``unpose bench --set``."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import pytest
+
+from unpose_core.config_overrides import OverrideError, apply_overrides
+from unpose_core.eval.bench import main
+from unpose_core.eval.methods import method_registry
+from unpose_core.eval.unpose_method import UnposeMethodConfig
+from unpose_core.gaussians.backend import RenderSettings
+from unpose_core.session import SessionConfig
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+
+def test_nested_fields_are_set_by_their_own_types() -> None:
+    cfg = apply_overrides(SessionConfig(), [
+        "prior=wonder3d", "wonder3d.checkpoint=/weights/wonder3d", "wonder3d.steps=20",
+        "use_backend=false", "tracker.registration.scoring.unmeasured_credit=0.5"])
+    assert cfg.prior == "wonder3d"
+    assert cfg.wonder3d.checkpoint == "/weights/wonder3d"
+    assert cfg.wonder3d.steps == 20
+    assert cfg.use_backend is False
+    assert cfg.tracker.registration.scoring.unmeasured_credit == 0.5
+    assert SessionConfig().tracker.registration.scoring.unmeasured_credit == 1.0  # the default is untouched
+    settings = apply_overrides(RenderSettings(), ["background=0.5,0.5,1"])
+    assert settings.background == (0.5, 0.5, 1.0)
+
+
+@pytest.mark.parametrize(("assignment", "says"), [
+    ("prior", "NAME=VALUE"),
+    ("priors=none", "unknown setting 'priors'"),
+    ("wonder3d=none", "group of settings"),
+    ("wonder3d.steps=many", "cannot read 'many' as int"),
+    ("use_backend=maybe", "cannot read 'maybe' as bool"),
+    ("prior.kind=x", "has no fields"),
+])
+def test_bad_overrides_say_what_is_wrong(assignment: str, says: str) -> None:
+    with pytest.raises(OverrideError, match=says):
+        apply_overrides(SessionConfig(), [assignment])
+
+
+def test_unpose_methods_take_overrides_and_the_baseline_rejects_them() -> None:
+    registry = method_registry()
+    method = registry["unpose-no-ba"](0, ["session.tracker.registration.scoring.unmeasured_credit=0.25"])
+    assert method.cfg.session.tracker.registration.scoring.unmeasured_credit == 0.25  # type: ignore[attr-defined]
+    assert method.cfg.session.use_backend is False  # type: ignore[attr-defined]
+    assert isinstance(method.cfg, UnposeMethodConfig)  # type: ignore[attr-defined]
+    with pytest.raises(OverrideError, match="no settings"):
+        registry["baseline"](0, ["session.prior=none"])
+
+
+def test_bench_cli_rejects_a_bad_override_before_loading_data(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "no_dataset"
+    assert main(["--dataset", str(missing), "--method", "unpose", "--set", "session.nope=1", "--out",
+                 str(tmp_path / "out")]) == 2
+    assert "unknown setting 'session.nope'" in capsys.readouterr().out
