@@ -60,3 +60,21 @@ def test_bench_cli_rejects_a_bad_override_before_loading_data(tmp_path: Path,
     assert main(["--dataset", str(missing), "--method", "unpose", "--set", "session.nope=1", "--out",
                  str(tmp_path / "out")]) == 2
     assert "unknown setting 'session.nope'" in capsys.readouterr().out
+
+
+def test_tracking_bench_applies_overrides_and_rejects_bad_ones(tmp_path: Path) -> None:
+    import json  # noqa: PLC0415
+
+    from conftest import SHARED_DATA  # noqa: PLC0415
+
+    from unpose_core.tracking.bench import main as bench_tracking  # noqa: PLC0415
+
+    models = SHARED_DATA / "ycbv_models"
+    assert bench_tracking(["--models", str(models), "--set", "tracker.nope=1", "--out", str(tmp_path)]) == 2
+    if not (models / "025_mug").is_dir():
+        pytest.skip("shared YCB-V models not found")
+    assert bench_tracking(["--models", str(models), "--objects", "025_mug", "--frames", "2", "--threads", "1",
+                           "--set", "tracker.min_inlier_ratio=0.5", "--out", str(tmp_path)]) == 0
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc["config"]["options"] == ["tracker.min_inlier_ratio=0.5"]
+    assert doc["objects"][0]["object"] == "025_mug"

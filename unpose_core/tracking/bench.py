@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from unpose_core.config_overrides import OverrideError, apply_overrides
 from unpose_core.eval.metrics import add_error
 from unpose_core.geometry.pointcloud import rotation_angle_deg
 from unpose_core.interfaces import CameraIntrinsics, RgbdFrame
@@ -139,7 +140,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--objects", nargs="*", default=list(DEFAULT_OBJECTS))
     p.add_argument("--frames", type=int, default=40)
     p.add_argument("--render-refine", action="store_true", help="add render-and-compare after ICP")
-    p.add_argument("--prior", choices=["embedded", "none"], default="embedded")
+    p.add_argument("--prior", choices=["embedded", "wonder3d", "none"], default="embedded",
+                   help="wonder3d needs --set wonder3d.checkpoint=DIR --set wonder3d.laplace_path=FILE")
+    p.add_argument("--set", dest="options", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a SessionConfig setting, e.g. tracker.min_inlier_ratio=0.5 (repeatable)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0 = default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True)
@@ -147,7 +151,11 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
-    cfg = SessionConfig(prior=args.prior, seed=args.seed)
+    try:
+        cfg = apply_overrides(SessionConfig(prior=args.prior, seed=args.seed), args.options)
+    except OverrideError as err:
+        log.error("%s", err)  # noqa: TRY400 - the message is the diagnosis
+        return 2
     if args.render_refine:
         cfg = replace(cfg, tracker=replace(cfg.tracker, render_refine=RenderRefineConfig()))
     results = []
@@ -160,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
         print(markdown(results[-1:]).splitlines()[-1], flush=True)  # noqa: T201
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps({"config": {"frames": args.frames, "prior": args.prior,
-                                                                  "render_refine": args.render_refine},
+                                                                  "render_refine": args.render_refine,
+                                                                  "options": args.options},
                                                        "objects": results}, indent=1))
     md = markdown(results)
     (args.out / "results.md").write_text(md)
