@@ -66,6 +66,18 @@ class InputPlacement:
     """(3,) object centre in the input camera frame."""
 
 
+def _local_path(value: Path | str, needs: str, name: str, *, folder: bool) -> Path:
+    """``value`` as an existing local folder or file, or a :class:`CheckpointError` that says which."""
+    if not str(value):
+        msg = f"the Wonder3D prior needs a {needs}; none is set"
+        raise CheckpointError(msg)
+    path = Path(value).expanduser()
+    if not (path.is_dir() if folder else path.is_file()):
+        msg = f"Wonder3D {name} not found: {path}"
+        raise CheckpointError(msg)
+    return path
+
+
 def _crop_box(mask: np.ndarray, margin: float) -> tuple[int, int, int, int]:
     ys, xs = np.nonzero(mask)
     x0, x1, y0, y1 = int(xs.min()), int(xs.max()) + 1, int(ys.min()), int(ys.max()) + 1
@@ -107,20 +119,9 @@ class Wonder3DMultiViewPrior:
             from unpose_core.prior.vggt.checkpoint import weights_file  # noqa: PLC0415 - torch
 
             weights_file(vggt_checkpoint)  # a missing path fails before the slow Wonder3D load
-        if not str(checkpoint):
-            msg = "the Wonder3D prior needs a local checkpoint folder (wonder3d-v1.0 layout); none is set"
-            raise CheckpointError(msg)
-        root = Path(checkpoint).expanduser()
-        if not root.is_dir():
-            msg = f"Wonder3D checkpoint folder not found: {root}"
-            raise CheckpointError(msg)
-        if not str(laplace_path):
-            msg = "the Wonder3D prior needs a fitted Laplace posterior (safetensors); none is set"
-            raise CheckpointError(msg)
-        lap = Path(laplace_path).expanduser()
-        if not lap.is_file():
-            msg = f"Wonder3D Laplace posterior not found: {lap}"
-            raise CheckpointError(msg)
+        root = _local_path(checkpoint, "local checkpoint folder (wonder3d-v1.0 layout)", "checkpoint folder",
+                           folder=True)
+        lap = _local_path(laplace_path, "fitted Laplace posterior (safetensors)", "Laplace posterior", folder=False)
         from unpose_core.prior.wonder3d.prior import Wonder3DPrior  # noqa: PLC0415 - torch, diffusers
 
         cfg = replace(cfg or Wonder3DConfig(), checkpoint=str(root), laplace_path=str(lap))
