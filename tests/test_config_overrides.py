@@ -78,3 +78,14 @@ def test_tracking_bench_applies_overrides_and_rejects_bad_ones(tmp_path: Path) -
     doc = json.loads((tmp_path / "results.json").read_text())
     assert doc["config"]["options"] == ["tracker.min_inlier_ratio=0.5"]
     assert doc["objects"][0]["object"] == "025_mug"
+
+
+def test_overrides_are_checked_against_the_named_method_before_anything_runs() -> None:
+    from unpose_core.eval.methods import check_options  # noqa: PLC0415
+
+    check_options("unpose-no-prior", ["session.prior=embedded"])
+    check_options("baseline", [])
+    with pytest.raises(OverrideError, match="unknown setting 'session.priors'"):
+        check_options("unpose-no-ba", ["session.priors=none"])
+    with pytest.raises(OverrideError, match="'baseline' has no settings"):
+        check_options("baseline", ["session.prior=none"])

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from unpose_core.eval import metrics
-from unpose_core.eval.methods import method_registry
+from unpose_core.eval.methods import check_options, method_registry
 from unpose_core.eval.protocol import (
     ObjectSequence,
     Setting,
@@ -32,7 +32,7 @@ from unpose_core.eval.protocol import (
 )
 from unpose_core.geometry.pointcloud import rotation_angle_deg
 from unpose_core.io.bop import BopScene, ModelInfo, load_models_info
-from unpose_core.config_overrides import OverrideError, apply_overrides
+from unpose_core.config_overrides import OverrideError
 from unpose_core.io.errors import DatasetError
 from unpose_core.sim.mesh import TexturedMesh, load_mesh
 
@@ -171,13 +171,7 @@ def run_bench(cfg: BenchConfig) -> dict[str, Any]:
     if cfg.method not in method_registry():
         msg = f"unknown method {cfg.method!r}; available: {sorted(method_registry())}"
         raise DatasetError(msg)
-    if cfg.options:  # check the overrides now, not after the data has loaded
-        from unpose_core.eval.unpose_method import UnposeMethodConfig  # noqa: PLC0415
-
-        if not cfg.method.startswith("unpose"):
-            msg = f"method {cfg.method!r} has no settings to override (got {list(cfg.options)})"
-            raise OverrideError(msg)
-        apply_overrides(UnposeMethodConfig(), cfg.options)
+    check_options(cfg.method, cfg.options)  # now, not after the data has loaded
     jobs = []
     scene_dirs = _scene_dirs(cfg.dataset, cfg.scenes)
     for scene_dir in scene_dirs:

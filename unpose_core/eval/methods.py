@@ -49,14 +49,29 @@ its configuration (:func:`unpose_core.config_overrides.apply_overrides`; a metho
 rejects any)."""
 
 
+def check_options(method: str, options: Sequence[str]) -> None:
+    """Fail now, with the reason, when ``options`` do not apply to ``method``'s configuration.
+
+    Raises:
+        OverrideError: For a method without settings, an unknown name or a bad value.
+
+    """
+    from unpose_core.config_overrides import OverrideError, apply_overrides  # noqa: PLC0415
+    from unpose_core.eval.unpose_method import configs  # noqa: PLC0415
+
+    if not options:
+        return
+    cfg = configs().get(method)
+    if cfg is None:
+        msg = f"method {method!r} has no settings to override (got {list(options)})"
+        raise OverrideError(msg)
+    apply_overrides(cfg, options)
+
+
 def _baseline(seed: int, options: Sequence[str] = ()) -> PoseMethod:
     from unpose_core.eval.baseline import ObservedPointsBaseline  # noqa: PLC0415
 
-    if options:
-        from unpose_core.config_overrides import OverrideError  # noqa: PLC0415
-
-        msg = f"the baseline has no settings to override (got {list(options)})"
-        raise OverrideError(msg)
+    check_options("baseline", options)
     return ObservedPointsBaseline(seed=seed)
 
 

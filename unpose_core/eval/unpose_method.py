@@ -109,20 +109,24 @@ class UnposeMethod:
         return PoseResult(result.T_camera_object, result.score)
 
 
-def factories() -> dict[str, object]:
-    """Name -> factory(seed, overrides) of the method and its ablations.
-
-    Overrides name fields of :class:`UnposeMethodConfig`, e.g. ``session.prior=wonder3d``.
-    """
+def configs() -> dict[str, UnposeMethodConfig]:
+    """Name -> configuration of the method and its ablations (what ``--set`` overrides)."""
     base = UnposeMethodConfig()
-    variants = {
+    return {
         "unpose": base,
         "unpose-no-uncertainty": replace(base, session=replace(base.session, use_uncertainty=False)),
         "unpose-no-prior": replace(base, session=replace(base.session, prior="none")),
         "unpose-no-ba": replace(base, session=replace(base.session, use_backend=False)),
     }
 
+
+def factories() -> dict[str, object]:
+    """Name -> factory(seed, overrides) of the method and its ablations.
+
+    Overrides name fields of :class:`UnposeMethodConfig`, e.g. ``session.prior=wonder3d``.
+    """
+
     def factory(name: str, cfg: UnposeMethodConfig) -> object:
         return lambda seed, options=(): UnposeMethod(name, seed, apply_overrides(cfg, options))
 
-    return {name: factory(name, cfg) for name, cfg in variants.items()}
+    return {name: factory(name, cfg) for name, cfg in configs().items()}
