@@ -18,9 +18,20 @@ def backproject(depth: Float32Array, intr: CameraIntrinsics, mask: npt.NDArray[n
     if mask is not None:
         valid &= mask.astype(bool)
     v, u = np.nonzero(valid)
-    z = depth[v, u].astype(np.float64)
-    pts = np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
-    return pts, (None if color is None else color[v, u])
+    return backproject_pixels(depth, intr, v, u), (None if color is None else color[v, u])
+
+
+def backproject_pixels(depth: Float32Array, intr: CameraIntrinsics, v: npt.NDArray[np.integer],
+                       u: npt.NDArray[np.integer]) -> FloatArray:
+    """Camera-frame points (N, 3) of pixels (row ``v``, column ``u``); their depth must be valid."""
+    return pixels_to_points(u, v, depth[v, u], intr)
+
+
+def pixels_to_points(u: npt.NDArray[np.integer], v: npt.NDArray[np.integer], z: npt.NDArray[np.floating],
+                     intr: CameraIntrinsics) -> FloatArray:
+    """Camera-frame points (N, 3) of pixels (column ``u``, row ``v``) at depths ``z`` (metres)."""
+    z = np.asarray(z, np.float64)
+    return np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
 
 
 def transform(T: npt.ArrayLike, points: FloatArray) -> FloatArray:

@@ -68,26 +68,25 @@ class CleanMask:
 def _discontinuities(depth: Float32Array, cfg: MaskCleaningConfig) -> npt.NDArray[np.bool_]:
     """Pixels with a depth jump to a 4-neighbour (either side of it)."""
     limit = cfg.jump_m + cfg.jump_fraction * depth
+    has = depth > 0
     out = np.zeros(depth.shape, bool)
-    for axis in (0, 1):
-        step = np.abs(np.diff(depth, axis=axis))
-        both = (np.take(depth, range(depth.shape[axis] - 1), axis=axis) > 0) & (
-            np.take(depth, range(1, depth.shape[axis]), axis=axis) > 0)
-        jump = both & (step > np.take(limit, range(depth.shape[axis] - 1), axis=axis))
-        if axis == 0:
-            out[:-1] |= jump
-            out[1:] |= jump
-        else:
-            out[:, :-1] |= jump
-            out[:, 1:] |= jump
+    down = has[:-1] & has[1:] & (np.abs(depth[1:] - depth[:-1]) > limit[:-1])
+    out[:-1] |= down
+    out[1:] |= down
+    right = has[:, :-1] & has[:, 1:] & (np.abs(depth[:, 1:] - depth[:, :-1]) > limit[:, :-1])
+    out[:, :-1] |= right
+    out[:, 1:] |= right
     return out
 
 
 def robust_mask(depth: Float32Array, mask: npt.NDArray[np.generic], fx: float,
                 cfg: MaskCleaningConfig | None = None) -> CleanMask:
-    """Steps 1-4 of the module docstring on the mask's bounding box; ``fx`` in pixels (the band's scale)."""
+    """Steps 1-4 of the module docstring on the mask's bounding box; ``fx`` in pixels (the band's scale).
+
+    ``depth`` in metres may hold NaN, inf or <= 0 for "no measurement" (those pixels are never kept).
+    """
     cfg = cfg or MaskCleaningConfig()
-    m = np.asarray(mask).astype(bool) & (depth > 0)
+    m = np.asarray(mask).astype(bool) & (depth > 0) & (depth < np.inf)
     valid = int(m.sum())
     if not cfg.enabled or valid == 0:
         return CleanMask(m, valid, valid)
@@ -107,9 +106,11 @@ def robust_mask(depth: Float32Array, mask: npt.NDArray[np.generic], fx: float,
         sizes = stats[1:, cv2.CC_STAT_AREA]
         biggest = 1 + int(np.argmax(sizes))
         z0 = float(np.median(d[labels == biggest]))
-        pieces = [k for k in range(1, n) if sizes[k - 1] >= cfg.min_piece_share * sizes[biggest - 1]
-                  and abs(float(np.median(d[labels == k])) - z0) <= cfg.piece_depth_m]
-        keep = np.isin(labels, pieces)
+        kept_label = np.zeros(n, bool)
+        for k in range(1, n):
+            kept_label[k] = k == biggest or (sizes[k - 1] >= cfg.min_piece_share * sizes[biggest - 1]
+                                             and abs(float(np.median(d[labels == k])) - z0) <= cfg.piece_depth_m)
+        keep = kept_label[labels]
         size_m = np.sqrt(float(keep.sum())) * z0 / max(fx, 1e-6)  # 4
         band = max(cfg.band_min_m, cfg.band_scale * size_m)
         keep &= np.abs(d - z0) <= band

@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 
 from unpose_core.gaussians.field import GaussianArrays, GaussianField
 from unpose_core.gaussians.mapping import Keyframe
-from unpose_core.geometry.pointcloud import backproject, invert
+from unpose_core.geometry.pointcloud import backproject_pixels, invert
 from unpose_core.pipeline import keyframe_policy
 from unpose_core.pipeline.masked_depth import robust_mask
 from unpose_core.pipeline.records import (
@@ -153,7 +153,7 @@ class TrackingStage:
 
     def clean(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> npt.NDArray[np.bool_]:
         """The mask's robust object surface (:mod:`unpose_core.pipeline.masked_depth`); share rejected kept."""
-        cleaned = robust_mask(clean_depth(frame.depth), mask, frame.intrinsics.fx, self.cfg.observation)
+        cleaned = robust_mask(np.asarray(frame.depth), mask, frame.intrinsics.fx, self.cfg.observation)
         self.last_rejected_share = cleaned.rejected_share
         return cleaned.mask
 
@@ -249,6 +249,10 @@ class TrackingStage:
         """Share of the frame's observed surface on measured model points (the policy's cue (b))."""
         if self.model is None or self._tree is None:
             return 1.0
-        pts, _ = backproject(clean_depth(frame.depth), frame.intrinsics, np.asarray(mask).astype(bool))
+        v, u = np.nonzero(np.asarray(mask).astype(bool))
+        step = max(1, len(v) // 1000)  # the share of 1000 evenly spread pixels is as good as of all
+        depth = np.asarray(frame.depth)[v[::step], u[::step]]
+        ok = np.isfinite(depth) & (depth > 0)
+        pts = backproject_pixels(frame.depth, frame.intrinsics, v[::step][ok], u[::step][ok])
         return keyframe_policy.measured_share(pts, T_camera_object, self.model, self._tree,
                                               self.cfg.measured_tolerance_m)

@@ -1,7 +1,10 @@
-"""Point-to-plane ICP of the observed (partial) cloud onto the (complete) model.
+"""Point-to-plane ICP of the observed (partial) cloud onto the (complete) model, one pose or many at once.
 
 Observed -> model is the robust direction: every observed point has a true counterpart on a complete
-model, while the model's far side has none in the observation.
+model, while the model's far side has none in the observation. Correspondences come from the
+model's closest-point table (:mod:`unpose_core.tracking.closest_point`), so one Gauss-Newton step
+for H poses is a handful of array operations over (H, N) points, whatever H is: tracking refines
+one pose, global registration all its hypotheses together.
 """
 
 from __future__ import annotations
@@ -10,15 +13,12 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from unpose_core._open3d import o3d
+from unpose_core.tracking.icp_kernels import icp_stage
 
 if TYPE_CHECKING:
     from unpose_core.interfaces import FloatArray
     from unpose_core.tracking.types import ObjectModel
-
-reg = o3d.pipelines.registration
 
 
 @dataclass(frozen=True)
@@ -34,67 +34,64 @@ class IcpConfig:
     robust_fraction: float = 0.5
     """Tukey kernel width as a fraction of each stage's distance."""
     weighted: bool = True
-    """Use the model's per-point weights (our Gauss-Newton solver); False = Open3D's (unweighted, faster
-    for many short runs such as scoring hypotheses)."""
+    """Multiply the robust weights by the model's per-point trust (False: every model point counts 1)."""
+    max_points: int = 0
+    """Observed points used (evenly strided); 0 = all given."""
+    converged_rad: float = 1e-5
+    """A pose whose step rotates less than this ..."""
+    converged_m: float = 1e-6
+    """... and moves less than this has converged and leaves the batch."""
+    table_cells_per_diameter: int = 96
+    """Resolution of the closest-point table (:mod:`unpose_core.tracking.closest_point`); a coarser one is
+    several times faster where the correspondences need not be exact (registration's quick ICP)."""
+
+
+@dataclass(frozen=True)
+class IcpFit:
+    """Refined poses of a batch and how well each fits."""
+
+    T_camera_object: FloatArray
+    """(H, 4, 4)."""
+    fitness: FloatArray
+    """(H,) share of observed points with a correspondence in the last stage."""
+    rmse: FloatArray
+    """(H,) RMS point-to-plane residual of those correspondences, metres."""
 
 
 class ModelIcp:
-    """ICP against one model (its Open3D cloud built once)."""
+    """ICP against one model (its closest-point table is the model's, built once per version)."""
 
     def __init__(self, model: ObjectModel, cfg: IcpConfig | None = None) -> None:
-        """Index the model."""
+        """Take the model's table and weights."""
         self.cfg = cfg or IcpConfig()
         self.model = model
-        self.target = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(model.points))
-        self.target.normals = o3d.utility.Vector3dVector(model.normals)
         self.diameter = max(model.diameter, 1e-3)
-        self.tree = cKDTree(model.points)  # weighted ICP, covariance and discrepancy share it
+        self.table = model.closest_points(self.cfg.table_cells_per_diameter)
         self.weights = np.ones(len(model.points)) if model.weights is None else np.asarray(model.weights, np.float64)
+        self._trust = self.weights if self.cfg.weighted else np.ones(len(model.points))
+        self._normals = np.ascontiguousarray(model.normals, np.float64)
 
     def refine(self, points_camera: FloatArray, T_camera_object: FloatArray) -> tuple[FloatArray, float, float]:
         """Refined T_camera_object, fitness (share of observed points matched) and inlier RMSE."""
-        if self.cfg.weighted:
-            return self._refine_weighted(points_camera, T_camera_object)
-        src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_camera))
-        T_oc = np.linalg.inv(T_camera_object)
-        fitness, rmse = 0.0, float("inf")
-        for frac, iters in zip(self.cfg.distances, self.cfg.iterations, strict=True):
-            dist = max(frac * self.diameter, self.cfg.min_distance_m)
-            est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=self.cfg.robust_fraction * dist * 2.0))
-            res = reg.registration_icp(src, self.target, dist, T_oc, est,
-                                       reg.ICPConvergenceCriteria(max_iteration=iters))
-            T_new = np.asarray(res.transformation)
-            if not np.all(np.isfinite(T_new)):
-                break
-            T_oc, fitness, rmse = T_new, float(res.fitness), float(res.inlier_rmse)
-        return np.linalg.inv(T_oc), fitness, rmse
+        fit = self.refine_many(points_camera, np.asarray(T_camera_object, np.float64)[None])
+        return fit.T_camera_object[0], float(fit.fitness[0]), float(fit.rmse[0])
 
-    def _refine_weighted(self, Q: FloatArray, T_camera_object: FloatArray) -> tuple[FloatArray, float, float]:
-        """Point-to-plane Gauss-Newton with Tukey weights times the model's point weights."""
-        T_oc = np.linalg.inv(T_camera_object)
-        P, N = self.model.points, self.model.normals
-        fitness, rmse = 0.0, float("inf")
+    def refine_many(self, points_camera: FloatArray, T_camera_object: FloatArray) -> IcpFit:
+        """Refine (H, 4, 4) poses of the model against one observed cloud, all in one batch."""
+        Q = np.asarray(points_camera, np.float64)
+        if self.cfg.max_points and len(Q) > self.cfg.max_points:
+            Q = Q[:: int(np.ceil(len(Q) / self.cfg.max_points))]
+        T_oc = np.linalg.inv(np.asarray(T_camera_object, np.float64))
+        H = len(T_oc)
+        fitness, rmse = np.zeros(H), np.full(H, np.inf)
+        if len(Q) < 6:
+            return IcpFit(np.asarray(np.linalg.inv(T_oc), np.float64), fitness, rmse)
         for frac, iters in zip(self.cfg.distances, self.cfg.iterations, strict=True):
             dist = max(frac * self.diameter, self.cfg.min_distance_m)
-            c = self.cfg.robust_fraction * dist * 2.0
-            for _ in range(iters):
-                Y = Q @ T_oc[:3, :3].T + T_oc[:3, 3]
-                d, j = self.tree.query(Y, distance_upper_bound=dist)
-                ok = np.isfinite(d)
-                if ok.sum() < 6:
-                    break
-                y, p, n = Y[ok], P[j[ok]], N[j[ok]]
-                r = ((y - p) * n).sum(axis=1)
-                w = np.where(np.abs(r) < c, (1.0 - (r / c) ** 2) ** 2, 0.0) * self.weights[j[ok]]
-                J = np.concatenate([np.cross(y, n), n], axis=1)  # d r / d (omega, v), left increment
-                H = (J * w[:, None]).T @ J + 1e-9 * np.eye(6)
-                x = -np.linalg.solve(H, (J * w[:, None]).T @ r)
-                T_oc = _exp_se3(x) @ T_oc
-                fitness = float(ok.mean())
-                rmse = float(np.sqrt(np.mean(r ** 2)))
-                if np.linalg.norm(x[:3]) < 1e-5 and np.linalg.norm(x[3:]) < 1e-6:
-                    break
-        return np.linalg.inv(T_oc), fitness, rmse
+            T_oc, fitness, rmse = icp_stage(Q, T_oc, self.table, self._normals, self._trust, dist,
+                                            self.cfg.robust_fraction * dist * 2.0, iters, self.cfg.converged_rad,
+                                            self.cfg.converged_m)
+        return IcpFit(np.asarray(np.linalg.inv(T_oc), np.float64), fitness, rmse)
 
     def covariance(self, points_camera: FloatArray, T_camera_object: FloatArray, distance_m: float | None = None,
                    ) -> FloatArray:
@@ -104,13 +101,12 @@ class ModelIcp:
         frame (``geometry_msgs/PoseWithCovariance``'s order); sigma^2 from the weighted residuals.
         Directions the surface does not constrain (a sphere's spin) come out large, as they should.
         """
-        tree = self.tree
         dist = distance_m if distance_m is not None else max(self.cfg.distances[-1] * self.diameter,
                                                              self.cfg.min_distance_m)
         T_oc = np.linalg.inv(T_camera_object)
         Y = points_camera @ T_oc[:3, :3].T + T_oc[:3, 3]
-        d, j = tree.query(Y, distance_upper_bound=dist)
-        ok = np.isfinite(d)
+        _, j = self.table.query(Y, dist)
+        ok = j >= 0
         if ok.sum() < 6:
             return np.diag([1.0] * 3 + [np.pi ** 2] * 3)
         R, t = T_camera_object[:3, :3], T_camera_object[:3, 3]
@@ -135,22 +131,5 @@ class ModelIcp:
         if len(points_camera) == 0:
             return float("inf")
         T_oc = np.linalg.inv(T_camera_object)
-        d, _ = self.tree.query(points_camera @ T_oc[:3, :3].T + T_oc[:3, 3])
+        d, _ = self.table.query(points_camera @ T_oc[:3, :3].T + T_oc[:3, 3])
         return float(np.median(d))
-
-
-def _exp_se3(x: FloatArray) -> FloatArray:
-    """4x4 of the twist ``(omega, v)`` (rotation first, as in the ICP Jacobian)."""
-    omega, v = x[:3], x[3:]
-    theta = float(np.linalg.norm(omega))
-    K = np.array([[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]])
-    if theta < 1e-10:
-        R, V = np.eye(3) + K, np.eye(3) + 0.5 * K
-    else:
-        a, b = np.sin(theta) / theta, (1.0 - np.cos(theta)) / theta ** 2
-        R = np.eye(3) + a * K + b * K @ K
-        V = np.eye(3) + b * K + (theta - np.sin(theta)) / theta ** 3 * K @ K
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = V @ v
-    return T

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from unpose_core.geometry.pointcloud import backproject
+from unpose_core.geometry.pointcloud import pixels_to_points
 from unpose_core.tracking.errors import TrackingError
 
 if TYPE_CHECKING:
@@ -90,7 +90,7 @@ def _grid(color: UInt8Array, depth: Float32Array, mask: BoolArray, bbox: tuple[i
     inside_u, inside_v = (u >= 0) & (u < W), (v >= 0) & (v < H)
     uu, vv = np.clip(u, 0, W - 1), np.clip(v, 0, H - 1)
     inside = inside_v[:, None] & inside_u[None, :]
-    d = np.where(inside, depth[vv[:, None], uu[None, :]], 0.0).astype(np.float32)
+    d = np.where(inside, clean_depth(depth[vv[:, None], uu[None, :]]), 0.0).astype(np.float32)
     m = inside & mask[vv[:, None], uu[None, :]] & (d > 0)
     c = np.where(inside[..., None], color[vv[:, None], uu[None, :]], 0).astype(np.float32) / 255.0
     return GridView(gx0, gy0, cell, size, d, m, c)
@@ -99,25 +99,28 @@ def _grid(color: UInt8Array, depth: Float32Array, mask: BoolArray, bbox: tuple[i
 def observe(frame: RgbdFrame, mask: npt.NDArray[np.generic], *, min_pixels: int = 50, max_points: int = 3000,
             coarse_grid: int = 24, fine_grid: int = 40, pad: float = 0.15, seed: int = 0) -> ObjectObservation:
     """Cut one object out of a frame; raises :class:`TrackingError` when too little of it is usable."""
-    depth = clean_depth(frame.depth)
     m = np.asarray(mask).astype(bool)
-    if m.shape != depth.shape or frame.color.shape[:2] != depth.shape:
-        msg = f"mask {m.shape}, colour {frame.color.shape[:2]} and depth {depth.shape} sizes disagree"
+    raw = np.asarray(frame.depth)
+    if m.shape != raw.shape or frame.color.shape[:2] != raw.shape:
+        msg = f"mask {m.shape}, colour {frame.color.shape[:2]} and depth {raw.shape} sizes disagree"
         raise TrackingError(msg)
-    valid = m & (depth > 0)
-    n = int(valid.sum())
+    # Work inside the mask's box: cleaning and scanning the whole frame cost more than the rest.
+    rows, cs = np.flatnonzero(m.any(axis=1)), np.flatnonzero(m.any(axis=0))
+    y0, x0 = (int(rows[0]), int(cs[0])) if len(rows) else (0, 0)
+    y1, x1 = (int(rows[-1]) + 1, int(cs[-1]) + 1) if len(rows) else (0, 0)
+    depth = clean_depth(raw[y0:y1, x0:x1])
+    valid = m[y0:y1, x0:x1] & (depth > 0)
+    v, u = np.nonzero(valid)
+    n = len(v)
     if n < min_pixels:
         msg = f"only {n} masked pixels with valid depth (< {min_pixels})"
         raise TrackingError(msg)
-    pts, cols = backproject(depth, frame.intrinsics, valid, frame.color)
-    if cols is None:  # backproject returns colours whenever it is given an image
-        msg = "the frame's colour image gave no colours"
-        raise TrackingError(msg)
-    if len(pts) > max_points:
-        sel = np.random.default_rng(seed).choice(len(pts), max_points, replace=False)
-        pts, cols = pts[sel], cols[sel]
-    rows, cs = np.flatnonzero(valid.any(axis=1)), np.flatnonzero(valid.any(axis=0))
-    bbox = (int(cs[0]), int(rows[0]), int(cs[-1] - cs[0] + 1), int(rows[-1] - rows[0] + 1))
+    bbox = (x0 + int(u.min()), y0 + int(v.min()), int(u.max() - u.min() + 1), int(v.max() - v.min() + 1))
+    if n > max_points:  # sample pixels first: back-projecting all of them cost more than the rest
+        sel = np.random.default_rng(seed).choice(n, max_points, replace=False)
+        v, u = v[sel], u[sel]
+    pts = pixels_to_points(x0 + u, y0 + v, depth[v, u], frame.intrinsics)
+    cols = frame.color[y0 + v, x0 + u]
     return ObjectObservation(frame.intrinsics, pts, cols, n, bbox,
-                             _grid(frame.color, depth, valid, bbox, coarse_grid, pad),
-                             _grid(frame.color, depth, valid, bbox, fine_grid, pad))
+                             _grid(frame.color, raw, m, bbox, coarse_grid, pad),
+                             _grid(frame.color, raw, m, bbox, fine_grid, pad))

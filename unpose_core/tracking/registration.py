@@ -39,7 +39,7 @@ class RegistrationConfig:
     in_plane: int = 6
     """In-plane rotations per viewpoint."""
     quick_icp: IcpConfig = field(default_factory=lambda: IcpConfig(distances=(0.15, 0.06), iterations=(6, 6),
-                                                                     weighted=False))
+                                                                     weighted=False, table_cells_per_diameter=40))
     """Short ICP run on every hypothesis before scoring (a 15-30 deg start converges; scoring the raw
     hypotheses would rank the right basin below lucky near-misses)."""
     quick_icp_points: int = 400
@@ -48,7 +48,8 @@ class RegistrationConfig:
     """Distinct best-scoring hypotheses refined with ICP."""
     distinct_deg: float = 25.0
     """Two hypotheses closer than this in rotation count as one."""
-    icp: IcpConfig = field(default_factory=IcpConfig)
+    icp: IcpConfig = field(default_factory=lambda: IcpConfig(max_points=1500))
+    """Refinement of the best few (all together, on up to 1500 observed points)."""
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
 
 
@@ -67,14 +68,14 @@ class Registration:
 
 def visible_centroid(model: ObjectModel, R: FloatArray, view_dir: FloatArray) -> FloatArray:
     """(H, 3) centroid, rotated into the camera, of the model points facing a camera along ``view_dir``."""
-    n = np.einsum("hij,mj->hmi", R, model.normals)
-    facing = (n @ view_dir) < 0.0  # (H, M)
-    p = np.einsum("hij,mj->hmi", R, model.points)
+    # n_rotated . view_dir = n . (R^T view_dir), and the mean of rotated points is the rotated mean:
+    # (M, 3) x (3, H) and (H, M) x (M, 3) products instead of rotating every point for every hypothesis.
+    facing = (model.normals @ (R.transpose(0, 2, 1) @ view_dir).T).T < 0.0  # (H, M)
     w = facing.astype(np.float64)
     cnt = w.sum(axis=1, keepdims=True)
-    mean_all = p.mean(axis=1)
-    mean_vis = (p * w[..., None]).sum(axis=1) / np.maximum(cnt, 1.0)
-    centres: FloatArray = np.where(cnt > 0, mean_vis, mean_all)
+    mean_vis = (w @ model.points) / np.maximum(cnt, 1.0)
+    mean_obj = np.where(cnt > 0, mean_vis, model.points.mean(axis=0))
+    centres: FloatArray = np.einsum("hij,hj->hi", R, mean_obj)
     return centres
 
 
@@ -119,16 +120,12 @@ class Registrar:
         T = self.hypotheses(obs)
         stride = max(1, len(obs.points) // self.cfg.quick_icp_points)
         few = obs.points[::stride]
-        T = np.stack([self.quick_icp.refine(few, T0)[0] for T0 in T])
+        T = self.quick_icp.refine_many(few, T).T_camera_object
         coarse = score_poses(self._coarse_model, T, obs, cfg=self.cfg.scoring)
         candidates = [T[i] for i in self._distinct_best(T, coarse)] + [np.asarray(g, dtype=np.float64) for g in guesses]
-        refined, fitness = [], []
-        for T0 in candidates:
-            T1, fit, _ = self.icp.refine(obs.points, T0)
-            refined.append(T1)
-            fitness.append(fit)
-        fine = score_poses(self.model, np.stack(refined), obs, fine=True, cfg=self.cfg.scoring)
+        fit = self.icp.refine_many(obs.points, np.stack(candidates))
+        fine = score_poses(self.model, fit.T_camera_object, obs, fine=True, cfg=self.cfg.scoring)
         best = int(np.argmax(fine.ranking))
-        return Registration(refined[best], float(fine.score[best]), float(fine.inlier_ratio[best]),
-                            float(fine.violation_ratio[best]), fitness[best], len(T) + len(guesses),
+        return Registration(fit.T_camera_object[best], float(fine.score[best]), float(fine.inlier_ratio[best]),
+                            float(fine.violation_ratio[best]), float(fit.fitness[best]), len(T) + len(guesses),
                             time.perf_counter() - t0)

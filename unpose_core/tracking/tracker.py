@@ -38,8 +38,10 @@ class TrackerConfig:
     """Tracking thresholds and the refinement chain."""
 
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    icp: IcpConfig = field(default_factory=lambda: IcpConfig(distances=(0.05, 0.02), iterations=(10, 10)))
-    """Frame-to-frame ICP (the motion since the last frame is small)."""
+    icp: IcpConfig = field(default_factory=lambda: IcpConfig(distances=(0.05, 0.02), iterations=(10, 10),
+                                                             max_points=1500))
+    """Frame-to-frame ICP (the motion since the last frame is small). 1500 of the 3000 observed points: 800
+    drifted on the mug's near-symmetric body (bench-tracking 56 % of frames within 5 mm / 5 deg, 90 % here)."""
     render_refine: RenderRefineConfig | None = None
     """Render-and-compare refinement after ICP (needs the field); None = ICP only."""
     min_inlier_ratio: float = 0.45
@@ -176,6 +178,7 @@ class Tracker:
             self._T_prev = self.T_camera_object
         self.T_camera_object = T
         self.state = TrackingState.OK
-        cov = self.icp.covariance(self._last_points, T) if self._last_points is not None else None
+        pts = self._last_points
+        cov = None if pts is None else self.icp.covariance(pts[:: max(1, len(pts) // 1000)], T)
         return TrackResult(T, TrackingState.OK, score, inliers, disc, registered=registered,
                            seconds=time.perf_counter() - t0, covariance=cov)

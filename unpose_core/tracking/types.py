@@ -4,13 +4,19 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from functools import cached_property
+from typing import TYPE_CHECKING, TypeVar
 
 import numpy as np
 
 from unpose_core._open3d import o3d
+from unpose_core.tracking.closest_point import ClosestPointConfig, ClosestPointTable
+
+T = TypeVar("T")
 
 if TYPE_CHECKING:
+    from collections.abc import Callable, Hashable
+
     from unpose_core.gaussians.field import GaussianField
     from unpose_core.interfaces import FloatArray, UInt8Array
 
@@ -46,7 +52,26 @@ class ObjectModel:
         """Centroid of the points."""
         return self.points.mean(axis=0) if len(self.points) else np.zeros(3)
 
-    @property
+    @cached_property
+    def _derived(self) -> dict[Hashable, object]:
+        return {}
+
+    def derived(self, key: Hashable, build: Callable[[], T]) -> T:
+        """What ``build`` makes of this model, built once per model and key (the model is immutable).
+
+        Registration, ICP and scoring keep their per-model precomputations here (closest-point
+        tables, tensors), so a model shared by several of them is prepared once.
+        """
+        if key not in self._derived:
+            self._derived[key] = build()
+        return self._derived[key]  # type: ignore[return-value]
+
+    def closest_points(self, cells_per_diameter: int = 96) -> ClosestPointTable:
+        """The model's closest-point table at this resolution (built on first use, then shared)."""
+        return self.derived(("closest_points", cells_per_diameter), lambda: ClosestPointTable(
+            self.points, self.diameter, ClosestPointConfig(cells_per_diameter=cells_per_diameter)))
+
+    @cached_property
     def diameter(self) -> float:
         """Largest extent of the axis-aligned box's diagonal, metres (robust to a few outliers)."""
         if len(self.points) < 2:
