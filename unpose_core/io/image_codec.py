@@ -194,10 +194,11 @@ def encode_compressed(pixels: npt.NDArray[np.generic], encoding: str, codec: str
 
 
 def encode_compressed_depth(pixels: npt.NDArray[np.generic], encoding: str, *, depth_max: float = 10.0,
-                            depth_quantization: float = 100.0) -> tuple[str, bytes]:
+                            depth_quantization: float = 100.0, png_level: int = 3) -> tuple[str, bytes]:
     """Compress depth as image_transport's ``compressedDepth`` transport (PNG) does.
 
-    16UC1 is stored losslessly; 32FC1 as quantized inverse depth (lossy, finer close up).
+    16UC1 is stored losslessly; 32FC1 as quantized inverse depth (lossy, finer close up). ``png_level``
+    0-9 trades time for size (the transport's own default is 9; 3 is ~3x faster and ~15 % larger).
     """
     if encoding in ("16UC1", "mono16"):
         header = _DEPTH_HEADER.pack(_INV_DEPTH, 0.0, 0.0)
@@ -215,7 +216,7 @@ def encode_compressed_depth(pixels: npt.NDArray[np.generic], encoding: str, *, d
     else:
         msg = f"compressedDepth supports 16UC1 and 32FC1, not {encoding!r}"
         raise ImageError(msg)
-    ok, buf = cv2.imencode(".png", img)
+    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, png_level])
     if not ok:
         msg = "OpenCV failed to encode depth as png"
         raise ImageError(msg)

@@ -61,6 +61,8 @@ class MakeBagConfig:
     images: ImageMode = "compressed"
     storage: Storage = "mcap"
     jpeg_quality: int = 90
+    png_level: int = 3
+    """PNG compression of the depth, 0-9 (9 = image_transport's compressedDepth default, smallest)."""
 
 
 def make_bag(cfg: MakeBagConfig, *, progress: bool = True) -> dict[str, int]:
@@ -139,7 +141,7 @@ def _write(cfg: MakeBagConfig, scene: BopScene, path: Path, *, progress: bool) -
             if comp:
                 fmt, data = image_codec.encode_compressed(rgb, "rgb8", "jpeg", cfg.jpeg_quality)
                 put(topics.COLOR + topics.COMPRESSED_SUFFIX, stamp, bm.compressed_image(stamp, frame, fmt, data))
-                fmt, data = image_codec.encode_compressed_depth(depth_mm, "16UC1")
+                fmt, data = image_codec.encode_compressed_depth(depth_mm, "16UC1", png_level=cfg.png_level)
                 put(topics.DEPTH + topics.COMPRESSED_DEPTH_SUFFIX, stamp,
                     bm.compressed_image(stamp, frame, fmt, data))
                 fmt, data = image_codec.encode_compressed(labels, "mono16", "png")
@@ -174,11 +176,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--images", choices=["raw", "compressed", "both"], default="compressed")
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
     p.add_argument("--jpeg-quality", type=int, default=90)
+    p.add_argument("--png-level", type=int, default=3, choices=range(10), metavar="0-9",
+                   help="PNG compression of the depth (9 = smallest, image_transport's default)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = MakeBagConfig(args.scene_dir, args.out, tuple(args.objects), args.models, args.first,
                         args.max_frames, args.stride, args.fps, images=args.images, storage=args.storage,
-                        jpeg_quality=args.jpeg_quality)
+                        jpeg_quality=args.jpeg_quality, png_level=args.png_level)
     try:
         counts = make_bag(cfg)
     except (UnposeError, OSError) as err:  # expected: missing scene or image, bad JSON, unwritable output

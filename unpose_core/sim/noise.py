@@ -26,13 +26,20 @@ class DepthNoiseModel:
     """Dropout probability within ``edge_px`` of a label change (object/background/object)."""
     p_missing_interior: float = 0.0105
     edge_px: float = 2.0
+    correlation_px: float = 0.0
+    """Gaussian correlation length of the axial noise, pixels; 0 = independent per pixel (as fitted). Same
+    per-pixel sigma either way."""
 
     def apply(self, depth_m: Float32Array, labels: UInt16Array, rng: np.random.Generator) -> UInt16Array:
         """Noisy depth in millimetres (0 = no measurement) from a noise-free render."""
         valid = depth_m > 0
         z_mm = depth_m.astype(np.float64) * 1000.0
         sigma = self.a_mm + self.b_mm_per_m2 * (depth_m.astype(np.float64) ** 2)
-        noisy = z_mm + rng.normal(0.0, 1.0, depth_m.shape) * sigma
+        unit = rng.normal(0.0, 1.0, depth_m.shape)
+        if self.correlation_px > 0:
+            unit = ndimage.gaussian_filter(unit, self.correlation_px)
+            unit /= max(float(unit.std()), 1e-12)
+        noisy = z_mm + unit * sigma
         # label image with "no surface" as its own class, so silhouette edges count as edges
         classes = np.where(valid, labels.astype(np.int64) + 1, 0)
         edge = np.zeros_like(valid)

@@ -47,6 +47,9 @@ class SequenceConfig:
     """Mesh of the object to track (OBJ with texture or coloured PLY), metres."""
     occluder: Path | None = None
     """A second object placed beside the target, partly hiding it from some views."""
+    others: tuple[Path, ...] = ()
+    """Further objects set in a row with the target (a multi-object table scene); the camera then looks at
+    the middle of the row."""
     n_frames: int = 60
     radius_m: tuple[float, float] = (0.35, 0.8)
     elevation_deg: tuple[float, float] = (15.0, 60.0)
@@ -55,6 +58,8 @@ class SequenceConfig:
     table: bool = True
     seed: int = 0
     scene_id: int = 1
+    turns: float = 1.0
+    """How far round the camera travels over the sequence (1 = one full circle; 0.2 = a short smooth arc)."""
 
 
 def object_id_for(path: Path) -> int:
@@ -126,28 +131,52 @@ def _bbox(mask: np.ndarray) -> list[int]:
     return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
-def write_sequence(cfg: SequenceConfig, out: Path, *, progress: bool = True) -> Path:
-    """Render the scene and write it under ``out``; returns the scene folder."""
-    rng = np.random.default_rng([cfg.seed, cfg.scene_id])
+def _layout(cfg: SequenceConfig, rng: np.random.Generator) -> tuple[dict[int, TexturedMesh], dict[int, FloatArray]]:
+    """Meshes by object id and their ``T_world_object`` on the table.
+
+    The target at the origin, the others in a row beside it (alternating sides), the occluder at a random
+    bearing next to the target.
+    """
     meshes = {object_id_for(cfg.target): load_mesh(cfg.target)}
     target_id = next(iter(meshes))
     world: dict[int, FloatArray] = {
         target_id: _place_on_table(meshes[target_id], np.zeros(2), rng.uniform(0, 2 * np.pi)),
     }
+    ends = [meshes[target_id].extent[:2].max() / 2] * 2  # how far the row reaches on each side
+    for k, path in enumerate(cfg.others):
+        oid = object_id_for(path)
+        if oid in meshes:
+            msg = f"{path} has the object id {oid} of another mesh in the scene"
+            raise ValueError(msg)
+        meshes[oid] = load_mesh(path)
+        side = k % 2
+        half = meshes[oid].extent[:2].max() / 2
+        x = (ends[side] + 0.04 + half) * (1 if side == 0 else -1)
+        ends[side] += 0.04 + 2 * half
+        world[oid] = _place_on_table(meshes[oid], np.array([x, rng.uniform(-0.03, 0.03)]), rng.uniform(0, 2 * np.pi))
     if cfg.occluder is not None:
         oid = object_id_for(cfg.occluder)
         meshes[oid] = load_mesh(cfg.occluder)
         gap = 0.5 * (meshes[target_id].extent[:2].max() + meshes[oid].extent[:2].max()) + 0.02
         ang = rng.uniform(0, 2 * np.pi)
         world[oid] = _place_on_table(meshes[oid], gap * np.array([np.cos(ang), np.sin(ang)]), rng.uniform(0, 2 * np.pi))
+    return meshes, world
+
+
+def write_sequence(cfg: SequenceConfig, out: Path, *, progress: bool = True) -> Path:
+    """Render the scene and write it under ``out``; returns the scene folder."""
+    rng = np.random.default_rng([cfg.seed, cfg.scene_id])
+    meshes, world = _layout(cfg, rng)
+    target_id = next(iter(meshes))
     write_models(meshes, out / "models")
     scene_dir = out / "test" / f"{cfg.scene_id:06d}"
     for sub in ("rgb", "depth", "mask", "mask_visib"):
         (scene_dir / sub).mkdir(parents=True, exist_ok=True)
-    target_centre = world[target_id][:3, 3] + np.array([0, 0, meshes[target_id].extent[2] / 2])
+    looked_at = [target_id, *(object_id_for(p) for p in cfg.others)]
+    target_centre = np.mean([world[i][:3, 3] + np.array([0, 0, meshes[i].extent[2] / 2]) for i in looked_at], axis=0)
     table = table_mesh(seed=cfg.seed)
     cams = orbit_poses(cfg.n_frames, cfg.radius_m, cfg.elevation_deg, seed=cfg.seed * 1000 + cfg.scene_id,
-                       target=target_centre)
+                       target=target_centre, turns=cfg.turns)
     K = cfg.intrinsics.K.reshape(-1).tolist()
     scene_camera, scene_gt, scene_info = {}, {}, {}
     ids = list(meshes)
@@ -189,15 +218,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=60)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-table", action="store_true")
-    p.add_argument("--width", type=int, default=640, help="image width (intrinsics scale with it)")
+    p.add_argument("--width", type=int, default=640, help="image width (4:3; intrinsics scale with it)")
+    p.add_argument("--height", type=int, default=0,
+                   help="image height (0 = 3/4 of the width); the focal length follows the height, so 424x240 "
+                        "is the RealSense's 16:9 mode with the same vertical field of view as 640x480")
+    p.add_argument("--together", action="store_true",
+                   help="one scene with every mesh in a row on the table (default: one scene per mesh)")
+    p.add_argument("--turns", type=float, default=1.0, help="how far round the camera goes (1 = a full circle)")
+    p.add_argument("--radius", type=float, nargs=2, default=(0.35, 0.8), metavar=("MIN", "MAX"),
+                   help="camera distance range, metres")
+    p.add_argument("--elevation", type=float, nargs=2, default=(15.0, 60.0), metavar=("MIN", "MAX"),
+                   help="camera elevation range, degrees")
+    p.add_argument("--noise-correlation-px", type=float, default=0.0,
+                   help="spatial correlation of the depth noise (0 = independent per pixel, as fitted on LM-O; "
+                        "a stereo camera such as a RealSense correlates over its matching window)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    s = args.width / 640
-    intr = CameraIntrinsics(args.width, round(480 * s), 615.0 * s, 615.0 * s, (640 * s - 1) / 2, (480 * s - 1) / 2)
-    for k, mesh in enumerate(args.meshes, start=1):
-        cfg = SequenceConfig(mesh, args.occluder, args.frames, intrinsics=intr, table=not args.no_table,
-                             seed=args.seed, scene_id=k)
-        # one dataset, one scene per target; models/ accumulates
-        scene = write_sequence(cfg, args.out)
-        log.info("wrote %s", scene)
+    height = args.height or round(args.width * 3 / 4)
+    f = 615.0 * height / 480
+    intr = CameraIntrinsics(args.width, height, f, f, (args.width - 1) / 2, (height - 1) / 2)
+    common = {"n_frames": args.frames, "intrinsics": intr, "table": not args.no_table, "seed": args.seed,
+              "turns": args.turns, "radius_m": tuple(args.radius), "elevation_deg": tuple(args.elevation),
+              "noise": DepthNoiseModel(correlation_px=args.noise_correlation_px)}
+    if args.together:
+        configs = [SequenceConfig(args.meshes[0], args.occluder, others=tuple(args.meshes[1:]), **common)]
+    else:  # one dataset, one scene per target; models/ accumulates
+        configs = [SequenceConfig(mesh, args.occluder, scene_id=k, **common)
+                   for k, mesh in enumerate(args.meshes, start=1)]
+    for cfg in configs:
+        log.info("wrote %s", write_sequence(cfg, args.out))
     return 0
