@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("unpose_ros.replay", "replay a bag through the node graph, record the outputs, score against GT"),
     "make-bag": ("unpose_core.io.make_bag", "convert a BOP scene into a RealSense-shaped rosbag2"),
     "make-synthetic": ("unpose_core.sim.sequence", "render synthetic RGB-D scenes of meshes in the BOP layout"),
+    "overlay": ("unpose_core.eval.overlay_video", "draw a replay's poses on its frames: overlay video, contact sheet"),
     "segment": ("unpose_core.segmentation.cli", "tabletop segmenter on one RGB-D frame: labels.png and an overlay"),
     "bench": ("unpose_core.eval.bench", "run a method over the reference-view protocol and score it"),
     "bag-info": ("unpose_core.io.bag_info", "list a bag's topics, types, counts and sync drops"),

@@ -84,3 +84,13 @@ def object_state(stamp_ns: int, camera_frame: str, object_id: int, T_camera_obje
 def object_array(stamp_ns: int, camera_frame: str, states: list[Any]) -> Any:  # noqa: ANN401
     """unpose_msgs/ObjectArray."""
     return _t("unpose_msgs/msg/ObjectArray")(header=header(stamp_ns, camera_frame), objects=states)
+
+
+def point_cloud(stamp_ns: int, frame_id: str, points: npt.ArrayLike) -> Any:  # noqa: ANN401
+    """sensor_msgs/PointCloud2 of (N, 3) float32 x, y, z (unorganised, little-endian)."""
+    xyz = np.ascontiguousarray(np.asarray(points, dtype="<f4").reshape(-1, 3))
+    field = _t("sensor_msgs/msg/PointField")
+    fields = [field(name=c, offset=4 * k, datatype=7, count=1) for k, c in enumerate("xyz")]  # 7 = FLOAT32
+    return _t("sensor_msgs/msg/PointCloud2")(
+        header=header(stamp_ns, frame_id), height=1, width=len(xyz), fields=fields, is_bigendian=False,
+        point_step=12, row_step=12 * len(xyz), data=np.frombuffer(xyz.tobytes(), dtype=np.uint8), is_dense=True)
