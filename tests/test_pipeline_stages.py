@@ -188,6 +188,31 @@ def test_mapping_stage_trusts_only_surface_a_real_keyframe_measured() -> None:
     assert record.keyframe_ids == (0, 1)
 
 
+def test_mapping_stage_publishes_a_rough_first_model_and_settles_it_later() -> None:
+    from unpose_core.pipeline import MappingStage  # noqa: PLC0415
+
+    cfg = SessionConfig(init_iterations=6, first_model_iterations=2,
+                        mapping=replace(SessionConfig().mapping, init_budget=3000))
+    views = orbit_keyframes(MESH, 2, turns=0.5, elevation_deg=(30.0, 30.0))
+    initial = InitialKeyframes(True, "", as_keyframe(views[0]), (replace(as_keyframe(views[1]), is_virtual=True),),
+                               None, np.eye(4))
+    stage = MappingStage(cfg, object_id=1)
+    stage.start(initial)
+    assert stage.last_stats is not None and stage.last_stats.iterations == 2
+    assert (stage.version, stage.owed_iterations) == (1, 4)
+    first = stage.record()
+    assert stage.settle()
+    assert stage.last_stats.iterations == 4
+    assert (stage.version, stage.owed_iterations) == (2, 0)
+    assert stage.record().version > first.version
+    assert not stage.settle()  # nothing owed: no new version
+    assert stage.version == 2
+    # All at once when the first pass is not shorter than the whole.
+    whole = MappingStage(replace(cfg, first_model_iterations=6), object_id=1)
+    whole.start(initial)
+    assert whole.owed_iterations == 0 and whole.last_stats is not None and whole.last_stats.iterations == 6
+
+
 def _labels(*boxes: tuple[int, int, int, int, int]) -> np.ndarray:
     out = np.zeros((240, 320), np.uint16)
     for object_id, y0, y1, x0, x1 in boxes:

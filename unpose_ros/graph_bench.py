@@ -272,8 +272,8 @@ class GraphMethod:
         if tf_mode != "none":
             d.publish_camera_pose(np.eye(4), self.stamp_of(first.observation.im_id))  # world = the first camera
         self._frame(first.observation)
-        d.wait(lambda: str(self.object_id) in d.stats.get("tracking", {}).get("objects", {}), self.timeout,
-               "the first model to reach tracking")
+        # The settled first model (mapping publishes a rough one first): what the in-process run starts from.
+        d.wait(lambda: self._settled_model_tracked(d), self.timeout, "the settled first model to reach tracking")
         d.wait(lambda: d.poses is not None, self.timeout, "the first keyframe poses")
         with d.cond:
             T_ours_c0 = messages.keyframe_poses_from_msg(d.poses)[0]  # type: ignore[arg-type]
@@ -288,6 +288,14 @@ class GraphMethod:
         recon = self._reconstruction(references)
         d.set_estimation("per-frame")
         return recon
+
+    def _settled_model_tracked(self, d: GraphDriver) -> bool:
+        """Mapping owes no initial steps and tracking holds its latest version (call under ``d.cond``)."""
+        key = str(self.object_id)
+        mapped = d.stats.get("mapping", {}).get("objects", {}).get(key)
+        tracked = d.stats.get("tracking", {}).get("objects", {}).get(key)
+        return (mapped is not None and tracked is not None and mapped.get("owed_iterations", 0) == 0
+                and tracked["model_version"] >= mapped["version"])
 
     def _offer_reference(self, ref: ReferenceView, T_gt_c0: FloatArray) -> None:
         """Step 3 for one reference: its camera pose on /tf, a capture request, the frame, then the verdict."""

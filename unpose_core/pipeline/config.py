@@ -97,6 +97,10 @@ class SessionConfig:
     """Real keyframes per object; later candidates are refused (counted)."""
     init_iterations: int = 40
     """Mapping steps after the first view and its prior views."""
+    first_model_iterations: int = 5
+    """Of those, the steps before the first model goes out (0 or >= init_iterations: all at once). The rest
+    run when mapping is next idle, so tracking starts on a rough model seconds earlier, then takes the
+    settled one."""
     keyframe_iterations: int = 20
     """Mapping steps after each new real keyframe."""
     keyframe_window: int | None = None

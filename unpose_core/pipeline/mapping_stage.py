@@ -1,6 +1,8 @@
 """Mapping stage: one object's Gaussian field from its keyframes, with carving and trust weights.
 
-1. Start: the first real view (id 0) and the prior's views (ids 1..k), ``init_iterations`` steps.
+1. Start: the first real view (id 0) and the prior's views (ids 1..k), ``init_iterations`` steps;
+   with ``first_model_iterations`` only that many, and :meth:`MappingStage.settle` runs the rest later
+   (the node graph publishes the rough model in between).
 2. Integrate: keyframes the backend accepted are added at the backend's (pose-graph) poses, the
    poses of the real keyframes already in the field are updated, ``keyframe_iterations`` steps.
 3. Around every optimisation, free-space carving by every real keyframe: real depth overrules the
@@ -54,6 +56,8 @@ class MappingStage:
         self._trust: Float32Array | None = None
         self._trust_version = -1
         self.last_stats: MappingStats | None = None
+        self.owed_iterations = 0
+        """Initial steps still to run (:meth:`settle`)."""
 
     # --- state -------------------------------------------------------------------------------------
     @property
@@ -88,7 +92,18 @@ class MappingStage:
         for k, vk in enumerate(initial.virtual, start=1):
             self._add(k, vk)
         self.stamp_ns = max(self.stamp_ns, stamp_ns)
-        self._optimize(self.cfg.init_iterations, None, should_stop)
+        first = self.cfg.first_model_iterations
+        now = first if 0 < first < self.cfg.init_iterations else self.cfg.init_iterations
+        self.owed_iterations = self.cfg.init_iterations - now
+        self._optimize(now, None, should_stop)
+
+    def settle(self, should_stop: Callable[[], bool] | None = None) -> bool:
+        """The initial steps :meth:`start` left for later; False = none were owed."""
+        if not self.owed_iterations:
+            return False
+        self._optimize(self.owed_iterations, None, should_stop)
+        self.owed_iterations = 0  # after the steps: until then the field is still the rough one
+        return True
 
     def integrate(self, poses: KeyframePosesRecord | None, new: Mapping[int, Keyframe],
                   should_stop: Callable[[], bool] | None = None) -> bool:
@@ -110,7 +125,9 @@ class MappingStage:
         moved = self.update_poses({k: T for k, T in refined.items() if k not in new})
         if not added and not moved:
             return False
-        self._optimize(self.cfg.keyframe_iterations, self.cfg.keyframe_window, should_stop)
+        # Initial steps still owed join this pass.
+        self._optimize(self.cfg.keyframe_iterations + self.owed_iterations, self.cfg.keyframe_window, should_stop)
+        self.owed_iterations = 0
         return True
 
     def update_poses(self, poses: Mapping[int, FloatArray]) -> int:

@@ -161,6 +161,9 @@ class ObjectSession:
                               time.perf_counter() - t0)
         self.tracking.set_keyframe_poses(poses)
         self.tracking.reset(init.T_camera_object)
+        # The rough first model, then the settled one, as the graph's mapper publishes them.
+        if self.mapping.settle():
+            self._publish_model()
         return InitReport(True, init.reason, init.T_camera_object, len(init.virtual), self.field.num,
                           init.seconds_prior, init.seconds_alignment, time.perf_counter() - t0)
 

@@ -120,35 +120,45 @@ class MappingNode(UnposeNode):
             self.stats.inc("models.saved_on_retry" if outcome.ok else "models.save_failed")
 
     # --- events -----------------------------------------------------------------------------------
-    def _handle(self, events: list[tuple[str, Any]]) -> None:  # noqa: C901
+    def _handle(self, events: list[tuple[str, Any]]) -> None:
         changed: set[int] = set()
+        settle: set[int] = set()
         for kind, msg in events:
             try:
-                if kind == "first":
-                    self._pending.setdefault(int(msg.object_id), PendingStart()).real = messages.keyframe_from_msg(msg)
-                    self._pending[int(msg.object_id)].stamp_ns = cv.stamp_to_ns(msg.header.stamp)
-                elif kind == "views":
-                    self._pending.setdefault(int(msg.object_id), PendingStart()).virtual = tuple(
-                        messages.keyframe_from_msg(v) for v in msg.views)
-                elif kind == "candidate":
-                    self._buffer(msg)
-                elif kind == "refine":
-                    self._refine(int(msg.data))
-                else:
-                    record = messages.poses_record_from_msg(msg)
-                    obj = self.objects.get(record.object_id)
-                    if obj is not None:
-                        obj.poses = record
-                        changed.add(record.object_id)
+                self._take(kind, msg, changed, settle)
             except (UnposeError, ValueError) as err:
                 self.stats.inc("keyframes.bad")
-                self.get_logger().warning(f"{kind} of object {msg.object_id} rejected: {err}")
+                self.get_logger().warning(f"{kind} of object {getattr(msg, 'object_id', msg)} rejected: {err}")
         for object_id in sorted(self._pending):
             if self._start(object_id):
                 changed.discard(object_id)
         for object_id in sorted(changed):
             self._integrate(object_id)
+        # After new objects' first models and keyframes: the initial steps a rough first model left over.
+        for object_id in sorted(settle):
+            self._settle(object_id)
         self._retry_saves()
+
+    def _take(self, kind: str, msg: Any, changed: set[int], settle: set[int]) -> None:  # noqa: ANN401
+        """One event: buffer it, or note which objects have work (done once per batch)."""
+        if kind == "first":
+            self._pending.setdefault(int(msg.object_id), PendingStart()).real = messages.keyframe_from_msg(msg)
+            self._pending[int(msg.object_id)].stamp_ns = cv.stamp_to_ns(msg.header.stamp)
+        elif kind == "views":
+            self._pending.setdefault(int(msg.object_id), PendingStart()).virtual = tuple(
+                messages.keyframe_from_msg(v) for v in msg.views)
+        elif kind == "candidate":
+            self._buffer(msg)
+        elif kind == "refine":
+            self._refine(int(msg.data))
+        elif kind == "settle":
+            settle.add(int(msg))
+        else:
+            record = messages.poses_record_from_msg(msg)
+            obj = self.objects.get(record.object_id)
+            if obj is not None:
+                obj.poses = record
+                changed.add(record.object_id)
 
     def _start(self, object_id: int) -> bool:
         pending = self._pending[object_id]
@@ -172,7 +182,17 @@ class MappingNode(UnposeNode):
         self.stats.inc("keyframes.virtual", len(pending.virtual))
         self.objects[object_id] = ObjectMap(stage)
         self._publish(object_id, save=True)
+        if stage.owed_iterations:
+            self.worker.submit(("settle", object_id))
         return True
+
+    def _settle(self, object_id: int) -> None:
+        obj = self.objects.get(object_id)
+        t0 = time.perf_counter()
+        if obj is None or not obj.stage.settle(should_stop=self._stopping.is_set):
+            return
+        self.stats.timing("settle", time.perf_counter() - t0)
+        self._publish(object_id, save=True)
 
     def _refine(self, steps_per_keyframe: int) -> None:
         for object_id, obj in sorted(self.objects.items()):
@@ -235,7 +255,8 @@ class MappingNode(UnposeNode):
         """Stats plus each object's model version and size."""
         snap = super().snapshot()
         snap["objects"] = {str(i): {"version": o.stage.version, "gaussians": o.stage.field.num,
-                                    "keyframes": len(o.stage.known)} for i, o in list(self.objects.items())}
+                                    "keyframes": len(o.stage.known), "owed_iterations": o.stage.owed_iterations}
+                           for i, o in list(self.objects.items())}
         return snap
 
 

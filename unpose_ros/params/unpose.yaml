@@ -30,6 +30,7 @@
         vggt_checkpoint: ""      # local VGGT-1B weights (model.safetensors/model.pt or its folder) for the views' geometry; "" = from the normal maps
       use_uncertainty: true
       init_iterations: 40
+      first_model_iterations: 5  # the first model goes to tracking after these steps; the rest follow when mapping is idle
       keyframe_iterations: 20
       keyframe_min_angle_deg: 30.0
       keyframe_min_score: 0.5
