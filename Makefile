@@ -36,6 +36,19 @@ sample-bag: setup
 demo-models: setup
 	$(PY) scripts/make_demo_models.py $(SHARED)/lmo_scene2/models bags/lmo_scene2/models --objects 1 10 11 --triangles 7000
 
+# How bags/ycb_table (the demo's 30 Hz stream) was made: the project's simulator (needs ../shared/data/ycbv_models).
+YCB_TABLE_SCENE := out/ycb_table_scene
+.PHONY: demo-bag
+demo-bag: setup
+	rm -rf $(YCB_TABLE_SCENE) bags/ycb_table
+	$(VENV)/bin/unpose make-synthetic $(YCB_TABLE_SCENE) $(SHARED)/ycbv_models/003_cracker_box/textured.obj \
+	    $(SHARED)/ycbv_models/025_mug/textured.obj $(SHARED)/ycbv_models/035_power_drill/textured.obj \
+	    --together --frames 300 --seed 1 --turns 0.2 --radius 0.5 0.7 --elevation 30 55 \
+	    --noise-correlation-px 2 --width 424 --height 240
+	$(VENV)/bin/unpose make-bag $(YCB_TABLE_SCENE)/test/000001 bags/ycb_table --fps 30 --images compressed \
+	    --jpeg-quality 85 --png-level 9
+	$(PY) scripts/make_demo_models.py $(YCB_TABLE_SCENE)/models bags/ycb_table/models --objects 2 14 15 --triangles 7000
+
 # Benchmarks (need ../shared/data). Results: out/<name>/results.{json,md}, curves.png, overlays.
 METHOD ?= baseline
 TEST_STRIDE ?= 1

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from conftest import ROOT, SAMPLE_BAG
@@ -21,6 +23,7 @@ from unpose_core.io.rgbd_stream import iter_bag_frames
 from unpose_core.io.sync import SyncStats
 
 UNPOSE = [sys.executable, "-m", "unpose_ros.cli"]
+DEMO_BAG = ROOT / "bags" / "ycb_table"
 
 
 @pytest.mark.parametrize(("images", "storage"), [("both", "mcap"), ("raw", "sqlite3")])
@@ -77,15 +80,34 @@ def test_bag_info_on_missing_bag_exits_2_with_message(tmp_path: Path) -> None:
     assert out.returncode == 2 and "does not exist" in out.stdout
 
 
-def test_demo_replays_sample_bag_across_processes_with_nothing_lost(ros_env: dict[str, str]) -> None:
-    out = subprocess.run([*UNPOSE, "demo", "--rate", "0", "--timeout", "120"], capture_output=True, text=True,
-                         env=ros_env, check=False, timeout=180)
+def test_demo_replays_the_30hz_bag_in_real_time_and_draws_what_the_graph_said(ros_env: dict[str, str],
+                                                                               tmp_path: Path) -> None:
+    out = subprocess.run([*UNPOSE, "demo", "--timeout", "150", "--out", str(tmp_path)], capture_output=True,
+                         text=True, env=ros_env, check=False, timeout=200)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "all messages arrived and decoded" in out.stdout
+    assert "values [2, 14, 15]" in out.stdout
+    assert "at rate 1.0" in out.stdout
+    # ADD / ADD-S against the ground-truth models shipped with the bag, not the reconstruction.
+    assert f"scoring against ground-truth models in {DEMO_BAG / 'models'}" in out.stdout
+    assert "reconstruction (" not in out.stdout
+    assert "Traceback" not in out.stderr
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["frames"] == 300 and results["frames_with_output"] > 0
+    sheet = cv2.imread(str(tmp_path / "contact_sheet.png"))
+    assert sheet is not None and sheet.shape[1] == 4 * 320
+    video = next(tmp_path.glob("overlay.*"))
+    assert video.stat().st_size > 100_000
+
+
+def test_demo_replays_the_real_image_bag_across_processes_with_nothing_lost(ros_env: dict[str, str]) -> None:
+    out = subprocess.run([*UNPOSE, "demo", "--bag", str(SAMPLE_BAG), "--rate", "0", "--max-frames", "4",
+                          "--timeout", "120", "--no-video"], capture_output=True, text=True, env=ros_env,
+                         check=False, timeout=180)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "all messages arrived and decoded" in out.stdout
     assert "values [1, 10, 11]" in out.stdout
-    # ADD / ADD-S against the ground-truth models shipped with the bag, not the reconstruction.
     assert f"scoring against ground-truth models in {SAMPLE_BAG / 'models'}" in out.stdout
-    assert "reconstruction (" not in out.stdout
     assert "Traceback" not in out.stderr
 
 

@@ -34,6 +34,22 @@ def test_the_sample_bag_ships_small_bop_models_of_its_three_objects() -> None:
         np.testing.assert_allclose(extent, info.bbox_size, atol=1.5e-3)
 
 
+def test_the_demo_bag_is_a_small_30hz_stream_of_three_objects_with_their_models() -> None:
+    from unpose_core.io import topics  # noqa: PLC0415
+    from unpose_core.io.bags import BagReader  # noqa: PLC0415
+    from unpose_core.io.messages import stamp_to_ns  # noqa: PLC0415
+
+    bag = demo.DEFAULT_BAG
+    assert sum(p.stat().st_size for p in bag.rglob("*") if p.is_file()) <= 20 * 2**20
+    with BagReader(bag) as reader:
+        assert {reader.topics[t][1] for t in reader.topics} == {300}
+        stamps = [stamp_to_ns(reader.deserialize(m).header.stamp) for m in reader.messages([topics.GROUND_TRUTH])]  # type: ignore[attr-defined]
+        ids = {int(o.object_id) for m in reader.messages([topics.GROUND_TRUTH])
+               for o in reader.deserialize(m).objects}  # type: ignore[attr-defined]
+    assert np.allclose(np.diff(stamps), NS / 30, atol=1)  # 30 Hz, evenly
+    assert ids == {2, 14, 15} == set(load_models_info(bag / "models"))
+
+
 def test_demo_uses_the_bag_models_by_default(tmp_path: Path) -> None:
     assert demo.gt_models(SAMPLE_BAG, None) == MODELS
     assert demo.gt_models(SAMPLE_BAG, tmp_path) == tmp_path
@@ -51,10 +67,12 @@ def test_demo_passes_the_ground_truth_models_to_the_replay(monkeypatch: pytest.M
     monkeypatch.setattr(demo, "run_demo", lambda *_: {})
     monkeypatch.setattr(replay, "run_replay", fake_replay)
     monkeypatch.setattr(replay, "report", lambda _: "")
-    assert demo.main(["--out", str(tmp_path), "--max-frames", "2"]) == 0
+    assert demo.main(["--bag", str(SAMPLE_BAG), "--out", str(tmp_path), "--max-frames", "2", "--no-video"]) == 0
     assert seen[0].models == MODELS
-    assert demo.main(["--out", str(tmp_path), "--no-gt-models"]) == 0
+    assert demo.main(["--bag", str(SAMPLE_BAG), "--out", str(tmp_path), "--no-gt-models", "--no-video"]) == 0
     assert seen[1].models is None
+    assert demo.main(["--out", str(tmp_path), "--no-video"]) == 0  # the default bag: the 30 Hz stream, in real time
+    assert seen[2].bag == demo.DEFAULT_BAG and seen[2].models == demo.DEFAULT_BAG / "models" and seen[2].rate == 1.0
 
 
 def _pose(rotvec: tuple[float, float, float], t: tuple[float, float, float]) -> np.ndarray:

@@ -1,4 +1,8 @@
-"""``unpose demo``: the bundled bag through the UnPose node graph, as on a robot.
+"""``unpose demo``: a bundled bag through the UnPose node graph, as on a robot.
+
+The default bag (``bags/ycb_table``) is a 10 s, 30 Hz camera stream of three YCB objects on a table,
+replayed in real time (``--rate 1``); ``--bag bags/lmo_scene2 --rate 0`` is the real-image check
+(LM-O, a sparse sample of a video, so every frame is a global registration).
 
 1. Transport check: ``unpose play`` publishes the bag and ``unpose monitor`` (another process)
    decodes every message and prints a table per topic; nothing may be lost or undecodable.
@@ -8,6 +12,8 @@
    models (``<bag>/models``, BOP layout: the bundled bag ships decimated LM-O models), and per-node
    timings, drops and memory. ``--timeout`` bounds the whole run: frames not replayed by then are
    skipped (and counted).
+3. Pictures: ``overlay.mp4`` and ``contact_sheet.png`` in ``--out``: every frame with each object's
+   model outline and axes at the estimated pose, coloured by tracking state.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from unpose_core.io.bags import BagReader
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-DEFAULT_BAG = Path(__file__).resolve().parents[1] / "bags" / "lmo_scene2"
+DEFAULT_BAG = Path(__file__).resolve().parents[1] / "bags" / "ycb_table"
 
 
 def gt_models(bag: Path, models: Path | None, *, use: bool = True) -> Path | None:
@@ -85,13 +91,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="unpose demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--bag", type=Path, default=DEFAULT_BAG)
-    p.add_argument("--rate", type=float, default=0.0, help="playback speed factor, 0 = as fast as the graph keeps up")
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="playback speed (1 = real time, as a camera; 0 = lockstep, as fast as the graph keeps up)")
     p.add_argument("--timeout", type=float, default=600.0, help="seconds for the whole demo")
     p.add_argument("--out", type=Path, default=None, help="keep the recording, models and logs here")
     p.add_argument("--skip-graph", action="store_true", help="only the transport check")
-    p.add_argument("--max-frames", type=int, default=60,
-                   help="frames replayed through the graph (0 = all 150; about 5 s per frame with three objects "
-                        "on a 2-core CPU)")
+    p.add_argument("--max-frames", type=int, default=0,
+                   help="frames replayed through the graph (0 = all; for bags/lmo_scene2 at --rate 0 about 3 s per "
+                        "frame with three objects on a 2-core CPU)")
+    p.add_argument("--no-video", action="store_true", help="skip the overlay video and contact sheet")
     p.add_argument("--models", type=Path, default=None,
                    help="BOP models folder for ADD / ADD-S (default: <bag>/models when it has models_info.json)")
     p.add_argument("--no-gt-models", action="store_true",
@@ -116,6 +124,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = run_replay(ReplayConfig(args.bag, out, args.rate, models=models, time_budget_s=budget,
                                       max_frames=args.max_frames))
     print(report(results))  # noqa: T201
+    if not args.no_video:
+        from unpose_core.eval.overlay_video import write_overlays  # noqa: PLC0415
+
+        drawn = write_overlays(args.bag, out / "bag", out, max_frames=args.max_frames)
+        print(f"\noverlay video {drawn.video}, contact sheet {drawn.sheet} "  # noqa: T201
+              f"({drawn.answered} of {drawn.frames} frames answered by the graph)")
     print(f"\nrecording, models, logs and results.json in {out}")  # noqa: T201
     codes = results["exit_codes"].values()
     graph_failed = results["frames_with_output"] == 0 or any(c not in (0, -2, -15) for c in codes)

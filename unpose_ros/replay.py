@@ -347,9 +347,12 @@ def report(results: dict[str, Any]) -> str:
     """Markdown tables: per-object accuracy and per-node timings."""
     e2e = results["end_to_end_latency_ms"]
     latency = f"p50 {e2e['p50']:.0f} ms, p95 {e2e['p95']:.0f} ms" if e2e else "n/a"
+    gt = sum(r["gt_frames"] for r in results["objects"].values())
+    ok = sum(r["ok"] for r in results["objects"].values())
+    tracked = f"; TRACKING_OK in {ok} of {gt} object-frames ({100 * ok / gt:.0f} %)" if gt else ""
     lines = [f"replayed {results['published']} of {results['frames']} frames of {results['bag']} at rate "  # noqa: ISC004
              f"{results['rate']} in {results['play_seconds']:.1f} s; {results['frames_with_output']} ObjectArrays; "
-             f"end-to-end latency {latency}", ""]
+             f"end-to-end latency {latency}{tracked}", ""]
     rows = ["| object | GT frames | estimated | tracked ok | ADD AUC | ADD-S AUC | ADD(-S) AUC | ADD med mm | "  # noqa: ISC004
             "ADD-S med mm | ADD(-S) med mm | last pose (x y z m) | model points | symmetry |",
             "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---|"]
