@@ -65,11 +65,18 @@ class InitReport:
     seconds_prior: float
     seconds_alignment: float
     seconds_mapping: float
+    seconds_first_mapping: float = 0.0
+    """Of ``seconds_mapping``, until the rough first model reached tracking (``first_model_iterations``)."""
 
     @property
     def seconds(self) -> float:
         """Total initialisation time."""
         return self.seconds_prior + self.seconds_alignment + self.seconds_mapping
+
+    @property
+    def seconds_to_first_model(self) -> float:
+        """Prior, alignment and the first mapping pass: when the graph can publish a first pose."""
+        return self.seconds_prior + self.seconds_alignment + (self.seconds_first_mapping or self.seconds_mapping)
 
 
 class ObjectSession:
@@ -161,11 +168,12 @@ class ObjectSession:
                               time.perf_counter() - t0)
         self.tracking.set_keyframe_poses(poses)
         self.tracking.reset(init.T_camera_object)
+        first = time.perf_counter() - t0
         # The rough first model, then the settled one, as the graph's mapper publishes them.
         if self.mapping.settle():
             self._publish_model()
         return InitReport(True, init.reason, init.T_camera_object, len(init.virtual), self.field.num,
-                          init.seconds_prior, init.seconds_alignment, time.perf_counter() - t0)
+                          init.seconds_prior, init.seconds_alignment, time.perf_counter() - t0, first)
 
     def _publish_model(self) -> None:
         """Mapping's new model goes to tracking and to the backend's verification (one build for both)."""

@@ -4,7 +4,8 @@ Per YCB-V object: a 640x480 camera circles the object on a textured table (a qua
 ``--frames`` frames, distance and elevation varying, depth with the LM-O-fitted sensor noise). The
 session initialises from frame 0 (prior -> alignment -> field -> mapping) with the mesh's frame as
 the object frame, then tracks every later frame, adding keyframes as new sides come into view.
-Reported: initialisation time (prior, alignment, mapping), per-frame tracking time (median, p95) of
+Reported: time to the first model (prior, alignment, the first mapping pass: when the graph can publish
+a first pose), initialisation time (prior, alignment, mapping), per-frame tracking time (median, p95) of
 frames that tracked without re-registration, the time of a forced global registration, and the
 share of frames within 5 mm / 5 deg and the mean ADD of the tracked poses.
 """
@@ -107,6 +108,7 @@ def run_object(path: Path, cfg: SessionConfig, frames: int, seed: int) -> dict[s
         "object": path.parent.name,
         "init_s": report.seconds, "init_prior_s": report.seconds_prior,
         "init_alignment_s": report.seconds_alignment, "init_mapping_s": report.seconds_mapping,
+        "first_model_s": report.seconds_to_first_model,
         "track_median_ms": float(np.median(tracked) * 1e3) if tracked else float("nan"),
         "track_p95_ms": float(np.percentile(tracked, 95) * 1e3) if tracked else float("nan"),
         "registration_median_s": float(np.median(reg_times)),
@@ -121,14 +123,15 @@ def run_object(path: Path, cfg: SessionConfig, frames: int, seed: int) -> dict[s
 
 def markdown(results: list[dict[str, Any]]) -> str:
     """Human-readable table."""
-    lines = [("| object | init s (prior/align/map) | track ms median / p95 | registration s | <5mm,5deg | "
-              "mean ADD mm | re-reg | keyframes |"), "|---|---|---|---|---:|---:|---:|---:|"]
+    lines = [("| object | first model s | init s (prior/align/map) | track ms median / p95 | registration s | "
+              "<5mm,5deg | mean ADD mm | re-reg | keyframes |"), "|---|---:|---|---|---|---:|---:|---:|---:|"]
     for r in results:
         if "error" in r:
-            lines.append(f"| {r['object']} | failed: {r['error']} | | | | | | |")
+            lines.append(f"| {r['object']} | failed: {r['error']} | | | | | | | |")
             continue
-        lines.append(f"| {r['object']} | {r['init_s']:.1f} ({r['init_prior_s']:.1f}/{r['init_alignment_s']:.1f}/"
-                     f"{r['init_mapping_s']:.1f}) | {r['track_median_ms']:.0f} / {r['track_p95_ms']:.0f} | "
+        lines.append(f"| {r['object']} | {r['first_model_s']:.1f} | {r['init_s']:.1f} ({r['init_prior_s']:.1f}/"
+                     f"{r['init_alignment_s']:.1f}/{r['init_mapping_s']:.1f}) | "
+                     f"{r['track_median_ms']:.0f} / {r['track_p95_ms']:.0f} | "
                      f"{r['registration_median_s']:.2f} | {100 * r['within_5mm_5deg']:.0f}% | {r['mean_add_mm']:.1f} | "
                      f"{r['re_registrations']} | {r['keyframes']} |")
     return "\n".join(lines) + "\n"
