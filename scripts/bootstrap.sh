@@ -53,4 +53,12 @@ if [ "$(cat "$STAMPS/msgs" 2>/dev/null)" != "$msgs_hash-$deps_hash" ]; then
 fi
 "$VENV/bin/python" -c "from unpose_msgs.msg import Keyframe, ObjectArray; from tf2_msgs.msg import TFMessage; \
 from vision_msgs.msg import Detection3DArray"
+# numba compiles the ICP kernel once (about 25 s) into unpose_core/tracking/__pycache__: at set-up, not at the
+# first registration of a node or test. Cheap when the cache is there (it is keyed by the source file).
+kernels_hash=$(sha256sum unpose_core/tracking/icp_kernels.py | cut -c1-16)-$deps_hash
+if [ "$(cat "$STAMPS/kernels" 2>/dev/null)" != "$kernels_hash" ] || ! ls unpose_core/tracking/__pycache__/icp_kernels*.nbi >/dev/null 2>&1; then
+  log "compiling the ICP kernels (numba, once)"
+  "$VENV/bin/python" -c "from unpose_core.tracking.icp_kernels import warm_up; warm_up()"
+  echo "$kernels_hash" > "$STAMPS/kernels"
+fi
 log "ready: $VENV"

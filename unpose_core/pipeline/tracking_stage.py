@@ -79,6 +79,19 @@ def tracking_model(record: ModelRecord, cfg: SessionConfig) -> tuple[ObjectModel
     return model, gaussian_field
 
 
+def prepared_tracking_model(record: ModelRecord, cfg: SessionConfig) -> tuple[ObjectModel, GaussianField]:
+    """:func:`tracking_model` with the closest-point tables its tracker looks up already built.
+
+    The tables are most of a model swap's cost; a node builds them before it takes the lock that frames wait on.
+    """
+    model, gaussian_field = tracking_model(record, cfg)
+    tracker = cfg.tracker
+    for cells in {tracker.icp.table_cells_per_diameter, tracker.registration.quick_icp.table_cells_per_diameter,
+                  tracker.registration.icp.table_cells_per_diameter}:
+        model.closest_points(cells)
+    return model, gaussian_field
+
+
 class TrackingStage:
     """Tracks one object against the latest model version."""
 

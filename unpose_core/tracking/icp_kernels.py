@@ -13,6 +13,7 @@ Two implementations of one function, :func:`icp_stage`:
 from __future__ import annotations
 
 import os
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -248,3 +249,21 @@ def exp_se3_batch(x: FloatArray) -> FloatArray:
     T[:, :3, :3] = eye + a[:, None, None] * K + b[:, None, None] * KK
     T[:, :3, 3] = np.einsum("hij,hj->hi", eye + b[:, None, None] * K + c[:, None, None] * KK, v)
     return T
+
+
+def warm_up() -> float:
+    """Load (or first compile) the compiled kernel now; returns the seconds it took.
+
+    numba loads its on-disk cache on the first call, about a second: a node calls this at start so that
+    its first registration does not pay it while frames queue.
+    """
+    if backend() != "numba":
+        return 0.0
+    from unpose_core.tracking.closest_point import ClosestPointConfig, ClosestPointTable  # noqa: PLC0415
+
+    t0 = time.perf_counter()
+    points = np.random.default_rng(0).normal(size=(64, 3)) * 0.05
+    normals = points / np.linalg.norm(points, axis=1, keepdims=True)
+    table = ClosestPointTable(points, 0.2, ClosestPointConfig(cells_per_diameter=8))
+    icp_stage(points[:16], np.eye(4)[None], table, normals, np.ones(len(points)), 0.05, 0.02, 1, 1e-6, 1e-6)
+    return time.perf_counter() - t0

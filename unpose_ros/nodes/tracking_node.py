@@ -46,7 +46,8 @@ from unpose_core.io.errors import ImageError
 from unpose_core.pipeline import SessionConfig, TrackingStage
 from unpose_core.pipeline.identity import GateReport, IdentityGate
 from unpose_core.pipeline.records import FIRST_KEYFRAME_ID, ModelRecord, TrackOutcome
-from unpose_core.tracking import TrackingState, TrackResult
+from unpose_core.pipeline.tracking_stage import prepared_tracking_model
+from unpose_core.tracking import TrackingState, TrackResult, icp_kernels
 from unpose_ros import conversions as cv
 from unpose_ros.nodes import messages
 from unpose_ros.nodes.base import UnposeNode, latched_qos, reliable_qos
@@ -109,6 +110,7 @@ class TrackingNode(UnposeNode):
         self.tracks: dict[int, ObjectTrack] = {}
         self._records: dict[int, ModelRecord] = {}
         """The latest model of every object, also of those evicted (rebuilt when they come back)."""
+        self._evicted: set[int] = set()
         self.gate = IdentityGate(replace(self.config.identity, stable_frames=1))
         self._track_lock = threading.Lock()
         """Held while a stage runs or its model is swapped (frame worker vs. model callback)."""
@@ -130,6 +132,8 @@ class TrackingNode(UnposeNode):
         if self.world_frame and self.T_world_camera is None:
             cache = self.param("tf_cache_s", 60.0, "TF history kept, seconds")
             self.tf = TfListener(self, TransformBufferConfig(cache_time_s=cache).setup(), count=self.stats.inc)
+        # The compiled ICP kernel loads (on a fresh clone: compiles) now, before frames can queue behind it.
+        self.get_logger().info(f"ICP kernels ({icp_kernels.backend()}) ready in {icp_kernels.warm_up():.1f} s")
         if model_dir:
             self._restore(ModelStore(model_dir))
         self.create_subscription(GaussianFieldMsg, "unpose/gaussian_fields", self._on_field, latched_qos(depth),
@@ -179,8 +183,12 @@ class TrackingNode(UnposeNode):
         track = self.tracks.get(record.object_id)
         stage = track.stage if track is not None else TrackingStage(self.config, record.object_id)
         try:
+            if record.version <= stage.version and stage.ready:
+                return
+            # Built outside the lock (points, closest-point tables): frames keep being tracked meanwhile.
+            built = prepared_tracking_model(record, self.config)
             with self._track_lock:
-                if not stage.set_model(record):
+                if not stage.set_model(record, built):
                     return
                 if track is None:
                     poses = self._keyframe_poses.get(record.object_id)
@@ -286,7 +294,10 @@ class TrackingNode(UnposeNode):
             with self._track_lock:
                 if self.tracks.pop(object_id, None) is not None:
                     self.stats.inc("objects.evicted")
-        for object_id in set(frame.object_ids()) - set(self.tracks):
+                    self._evicted.add(object_id)
+        # Only evicted objects come back this way (a model still being set up is not "returned").
+        for object_id in set(frame.object_ids()) & self._evicted:
+            self._evicted.discard(object_id)
             record = self._records.get(object_id)
             if record is not None:
                 self._set_model(record)
