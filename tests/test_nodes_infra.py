@@ -218,7 +218,7 @@ def test_keyed_latch_gives_a_late_joiner_every_objects_latest(context: Context) 
 def test_looped_replay_restamps_every_pass_after_the_last() -> None:
     from rosbags.typesys import Stores, get_typestore  # noqa: PLC0415
 
-    from unpose_ros.replay import looped, restamp_cdr  # noqa: PLC0415
+    from unpose_ros.replay import loop_shifts, looped, restamp_cdr  # noqa: PLC0415
 
     ts = get_typestore(Stores.ROS2_JAZZY)
     header, time_t = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
@@ -239,3 +239,5 @@ def test_looped_replay_restamps_every_pass_after_the_last() -> None:
     assert len(out) == 9
     assert stamps == sorted(stamps) and len(set(stamps)) == 9  # strictly increasing across passes
     assert out[3][2] == [("a", 300)]
+    assert loop_shifts(groups, 3) == [0, 300, 600]  # the ground truth of every pass moves with it
+    assert [g[0] for g in out[3:6]] == [100 + 300, 200 + 300, 300 + 300]

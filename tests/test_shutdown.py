@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
@@ -68,3 +69,33 @@ def test_destroying_a_node_cancels_a_busy_worker_cooperatively(context: Context)
     assert time.monotonic() - t0 < 2.0
     assert not worker.alive and not node.workers_alive
     assert len(steps) < 30
+
+
+def test_a_terminated_replay_stops_the_graph_it_launched(ros_env: dict[str, str], tmp_path: Path) -> None:
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    from conftest import ROOT  # noqa: PLC0415
+
+    proc = subprocess.Popen([sys.executable, "-m", "unpose_ros.cli", "replay", str(ROOT / "bags" / "ycb_table"),
+                             "--rate", "1", "--out", str(tmp_path)], env=ros_env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 90
+    tracking_log = tmp_path / "logs" / "tracking.log"
+    while time.monotonic() < deadline and "ICP kernels" not in (tracking_log.read_text() if tracking_log.exists() else ""):
+        time.sleep(0.5)
+    assert proc.poll() is None, proc.communicate()
+    proc.terminate()  # SIGTERM, as a process manager or `timeout` sends
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130
+    assert "Traceback" not in err
+    time.sleep(1.0)
+    left = [c for c in (_cmdline(p) for p in Path("/proc").iterdir() if p.name.isdigit()) if f"model_dir:={tmp_path}" in c]
+    assert not left, f"orphaned nodes: {left}"
+
+
+def _cmdline(proc_dir: Path) -> str:
+    try:
+        return (proc_dir / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:  # exited meanwhile
+        return ""

@@ -17,7 +17,9 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import signal
 import struct
 import sys
 import tempfile
@@ -31,7 +33,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2
@@ -90,8 +92,8 @@ class ReplayConfig:
     max_frames: int = 0
     """Play only the first frames (0 = all)."""
     loops: int = 1
-    """Play the frames this many times, each pass restamped after the last (a longer stream for load
-    tests; ground truth scores the first pass)."""
+    """Play the frames this many times, each pass restamped after the last (a longer stream: the camera
+    jumps back to the start between passes); the ground truth is restamped with them and scores every pass."""
     time_budget_s: float = 0.0
     """Stop playing new frames after this long (0 = no limit); the rest count as ``skipped``."""
     storage: str = "mcap"
@@ -231,15 +233,21 @@ def restamp_cdr(rawdata: bytes, offset_ns: int) -> bytes:
     return bytes(out)
 
 
+def loop_shifts(groups: list[tuple[int, int, list[Any]]], loops: int) -> list[int]:
+    """Stamp and log-time shift of each pass of :func:`looped` (the first is 0)."""
+    if not groups:
+        return [0]
+    span = groups[-1][1] - groups[0][1]
+    period = span // max(len(groups) - 1, 1)
+    return [k * (span + period) for k in range(max(loops, 1))]
+
+
 def looped(groups: list[tuple[int, int, list[Any]]], loops: int) -> list[tuple[int, int, list[Any]]]:
     """``groups`` repeated ``loops`` times, each pass shifted in stamp and log time past the previous."""
     if loops <= 1 or not groups:
         return groups
-    span = groups[-1][1] - groups[0][1]
-    period = span // max(len(groups) - 1, 1)
     out = list(groups)
-    for k in range(1, loops):
-        shift = k * (span + period)
+    for shift in loop_shifts(groups, loops)[1:]:
         out += [(stamp + shift, log + shift, [(m, shift) for m in msgs]) for stamp, log, msgs in groups]
     return out
 
@@ -304,10 +312,11 @@ def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
             node = Replay(cfg, bag, writer, context)
             executor = SingleThreadedExecutor(context=context)
             executor.add_node(node)
-            spinner = threading.Thread(target=executor.spin, daemon=True)
+            spinner = threading.Thread(target=_spin, args=(executor,), daemon=True)
             spinner.start()
             groups = frame_groups(bag, node.frame_topics)
             groups = groups[: cfg.max_frames] if cfg.max_frames else groups
+            gt |= {stamp + shift: poses for shift in loop_shifts(groups, cfg.loops)[1:] for stamp, poses in gt.items()}
             groups = looped(groups, cfg.loops)
             readers = 2 if cfg.launch else 1  # prior and tracking take camera frames
             if not node.wait_for(lambda: node.subscribers_ready(readers), 120.0):
@@ -462,6 +471,16 @@ def stats_table(nodes: dict[str, dict[str, Any]]) -> str:
     return "\n".join(rows)
 
 
+def _spin(executor: SingleThreadedExecutor) -> None:
+    """Spin until the context shuts down (an interrupted replay shuts it down under the spinner)."""
+    with contextlib.suppress(ExternalShutdownException):
+        executor.spin()
+
+
+def _interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt(signum)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """``unpose replay BAG [--rate R] [--out DIR] [--models DIR] [--composed] [-- ROS args]``."""
     args = list(sys.argv[1:] if argv is None else argv)
@@ -482,6 +501,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print results.json instead of the tables")
     a = p.parse_args(own)
     out = a.out or Path(tempfile.mkdtemp(prefix="unpose_replay_"))
+    signal.signal(signal.SIGTERM, _interrupt)  # as Ctrl-C: the launched graph is stopped, not orphaned
     cfg = ReplayConfig(a.bag, out, a.rate, a.models, not a.no_launch, a.composed, a.params, max_frames=a.max_frames,
                        loops=a.loops, storage=a.storage, ros_args=tuple(ros_args))
     try:
