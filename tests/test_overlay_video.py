@@ -136,4 +136,7 @@ def test_write_overlays_makes_a_video_of_every_frame_and_a_contact_sheet(two_box
         cap.release()
     sheet = cv2.imread(str(out.sheet))
     assert sheet.shape == (240, 4 * 320, 3)  # four frames, one row of 320 px tiles
+    # A looped replay: every pass drawn; only the first pass was answered in this recording.
+    looped = write_overlays(bag, tmp_path / "rec", tmp_path / "looped", loops=2)
+    assert (looped.frames, looped.answered) == (12, 4)
 

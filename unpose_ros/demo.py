@@ -99,6 +99,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--max-frames", type=int, default=0,
                    help="frames replayed through the graph (0 = all; for bags/lmo_scene2 at --rate 0 about 3 s per "
                         "frame with three objects on a 2-core CPU)")
+    p.add_argument("--loops", type=int, default=0,
+                   help="play the frames this many times (the camera jumps back to the start between passes); "
+                        "0 = 3 for the default bag (the first models take most of one 10 s pass on a 2-core CPU), "
+                        "else 1")
     p.add_argument("--no-video", action="store_true", help="skip the overlay video and contact sheet")
     p.add_argument("--models", type=Path, default=None,
                    help="BOP models folder for ADD / ADD-S (default: <bag>/models when it has models_info.json)")
@@ -106,6 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="score against the method's own reconstruction instead of ground-truth models")
     args = p.parse_args(argv)
     models = gt_models(args.bag, args.models, use=not args.no_gt_models)
+    args.loops = args.loops or (3 if args.bag == DEFAULT_BAG else 1)
     t0 = time.monotonic()
     result = run_demo(args.bag, args.rate, args.timeout)
     bad = [t for t, r in result.items() if r["count"] != r["expected"] or r["decode_errors"]]
@@ -122,12 +127,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"scoring against {'ground-truth models in ' + str(models) if models else 'the reconstruction'}",  # noqa: T201
           flush=True)
     results = run_replay(ReplayConfig(args.bag, out, args.rate, models=models, time_budget_s=budget,
-                                      max_frames=args.max_frames))
+                                      max_frames=args.max_frames, loops=args.loops))
     print(report(results))  # noqa: T201
     if not args.no_video:
         from unpose_core.eval.overlay_video import write_overlays  # noqa: PLC0415
 
-        drawn = write_overlays(args.bag, out / "bag", out, max_frames=args.max_frames)
+        drawn = write_overlays(args.bag, out / "bag", out, max_frames=args.max_frames, loops=args.loops)
         print(f"\noverlay video {drawn.video}, contact sheet {drawn.sheet} "  # noqa: T201
               f"({drawn.answered} of {drawn.frames} frames answered by the graph)")
     print(f"\nrecording, models, logs and results.json in {out}")  # noqa: T201

@@ -162,32 +162,37 @@ class OverlayOutputs:
 
 
 def write_overlays(bag: Path, recording: Path, out_dir: Path, *, fps: float = 0.0, max_frames: int = 0,
-                   sheet_frames: int = 12) -> OverlayOutputs:
+                   loops: int = 1, sheet_frames: int = 12) -> OverlayOutputs:
     """``overlay.mp4`` (or ``overlay.gif`` where no MP4 encoder exists) and ``contact_sheet.png`` in ``out_dir``.
 
     ``fps`` 0 takes the bag's own frame rate (from its stamps); ``max_frames`` > 0 draws only the first
-    frames (those a shortened replay played).
+    frames (those a shortened replay played); ``loops`` > 1 draws every pass of a looped replay (each
+    pass restamped one frame period after the last, as ``unpose replay --loops`` does).
     """
     rec = read_recording(recording)
     frames = list(itertools.islice(iter_bag_frames(bag, require_mask=False), max_frames or None))
     if not frames:
         msg = f"{bag} has no camera frames"
         raise ValueError(msg)
+    span_ns = frames[-1].stamp_ns - frames[0].stamp_ns
+    period_ns = span_ns // max(len(frames) - 1, 1)
     if fps <= 0:
-        span = (frames[-1].stamp_ns - frames[0].stamp_ns) * 1e-9
-        fps = (len(frames) - 1) / span if span > 0 and len(frames) > 1 else 10.0
+        fps = 1e9 / period_ns if period_ns > 0 else 10.0
     out_dir.mkdir(parents=True, exist_ok=True)
-    drawn = []
-    for k, frame in enumerate(frames):
-        t = (frame.stamp_ns - frames[0].stamp_ns) * 1e-9
-        drawn.append(draw_frame(frame.color, frame.intrinsics, rec.objects.get(frame.stamp_ns), rec.models,
-                                f"frame {k} t={t:5.2f}s"))
+    drawn, answered = [], 0
+    for n in range(max(loops, 1)):
+        shift = n * (span_ns + period_ns)
+        for k, frame in enumerate(frames):
+            stamp = frame.stamp_ns + shift
+            answered += stamp in rec.objects
+            t = (stamp - frames[0].stamp_ns) * 1e-9
+            drawn.append(draw_frame(frame.color, frame.intrinsics, rec.objects.get(stamp), rec.models,
+                                    f"frame {k} t={t:5.2f}s" + (f" pass {n + 1}/{loops}" if loops > 1 else "")))
     video = _write_video(drawn, out_dir / "overlay.mp4", fps)
     picks = np.unique(np.linspace(0, len(drawn) - 1, min(sheet_frames, len(drawn))).round().astype(int))
     sheet = out_dir / "contact_sheet.png"
     cv2.imwrite(str(sheet), cv2.cvtColor(contact_sheet([drawn[i] for i in picks]), cv2.COLOR_RGB2BGR))
-    answered = sum(f.stamp_ns in rec.objects for f in frames)
-    return OverlayOutputs(video, sheet, len(frames), answered)
+    return OverlayOutputs(video, sheet, len(drawn), answered)
 
 
 def _write_video(frames: Iterable[UInt8Array], path: Path, fps: float) -> Path:
@@ -219,8 +224,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("out", type=Path, help="folder for overlay.mp4 and contact_sheet.png")
     p.add_argument("--fps", type=float, default=0.0, help="video frame rate (0 = the bag's)")
     p.add_argument("--max-frames", type=int, default=0, help="only the first frames (0 = all)")
+    p.add_argument("--loops", type=int, default=1, help="the replay's --loops")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    res = write_overlays(a.bag, a.recording, a.out, fps=a.fps, max_frames=a.max_frames)
+    res = write_overlays(a.bag, a.recording, a.out, fps=a.fps, max_frames=a.max_frames, loops=a.loops)
     print(f"{res.video}, {res.sheet}: {res.answered} of {res.frames} frames answered")  # noqa: T201
     return 0
