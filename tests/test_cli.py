@@ -82,7 +82,7 @@ def test_bag_info_on_missing_bag_exits_2_with_message(tmp_path: Path) -> None:
 
 def test_demo_replays_the_30hz_bag_in_real_time_and_draws_what_the_graph_said(ros_env: dict[str, str],
                                                                                tmp_path: Path) -> None:
-    out = subprocess.run([*UNPOSE, "demo", "--timeout", "150", "--out", str(tmp_path)], capture_output=True,
+    out = subprocess.run([*UNPOSE, "demo", "--timeout", "150", "--loops", "1", "--out", str(tmp_path)], capture_output=True,
                          text=True, env=ros_env, check=False, timeout=200)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "all messages arrived and decoded" in out.stdout

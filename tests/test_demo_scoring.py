@@ -73,6 +73,7 @@ def test_demo_passes_the_ground_truth_models_to_the_replay(monkeypatch: pytest.M
     assert seen[1].models is None
     assert demo.main(["--out", str(tmp_path), "--no-video"]) == 0  # the default bag: the 30 Hz stream, in real time
     assert seen[2].bag == demo.DEFAULT_BAG and seen[2].models == demo.DEFAULT_BAG / "models" and seen[2].rate == 1.0
+    assert (seen[0].loops, seen[2].loops) == (1, 3)  # three passes of the demo stream, one of any other bag
 
 
 def _pose(rotvec: tuple[float, float, float], t: tuple[float, float, float]) -> np.ndarray:
