@@ -44,6 +44,7 @@ from unpose_core.errors import UnposeError
 from unpose_core.eval import metrics
 from unpose_core.io import topics
 from unpose_core.io.bags import BagReader, BagWriter
+from unpose_core.io.bags import loop_shifts as bag_loop_shifts
 from unpose_core.io.messages import pose_to_matrix, stamp_to_ns
 from unpose_ros.conversions import matrix_from_pose, point_cloud2_to_arrays
 from unpose_ros.launch import DEFAULT_PARAMS, LaunchConfig, Launcher
@@ -237,9 +238,7 @@ def loop_shifts(groups: list[tuple[int, int, list[Any]]], loops: int) -> list[in
     """Stamp and log-time shift of each pass of :func:`looped` (the first is 0)."""
     if not groups:
         return [0]
-    span = groups[-1][1] - groups[0][1]
-    period = span // max(len(groups) - 1, 1)
-    return [k * (span + period) for k in range(max(loops, 1))]
+    return bag_loop_shifts(groups[0][1], groups[-1][1], len(groups), loops)
 
 
 def looped(groups: list[tuple[int, int, list[Any]]], loops: int) -> list[tuple[int, int, list[Any]]]:

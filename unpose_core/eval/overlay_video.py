@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 
 from unpose_core.geometry.pointcloud import project, transform
-from unpose_core.io.bags import BagReader
+from unpose_core.io.bags import BagReader, loop_shifts
 from unpose_core.io.messages import pose_to_matrix, stamp_to_ns
 from unpose_core.io.rgbd_stream import iter_bag_frames
 
@@ -174,14 +174,13 @@ def write_overlays(bag: Path, recording: Path, out_dir: Path, *, fps: float = 0.
     if not frames:
         msg = f"{bag} has no camera frames"
         raise ValueError(msg)
-    span_ns = frames[-1].stamp_ns - frames[0].stamp_ns
-    period_ns = span_ns // max(len(frames) - 1, 1)
+    shifts = loop_shifts(frames[0].stamp_ns, frames[-1].stamp_ns, len(frames), loops)  # as the replay restamps
+    period_ns = (frames[-1].stamp_ns - frames[0].stamp_ns) // max(len(frames) - 1, 1)
     if fps <= 0:
         fps = 1e9 / period_ns if period_ns > 0 else 10.0
     out_dir.mkdir(parents=True, exist_ok=True)
     drawn, answered = [], 0
-    for n in range(max(loops, 1)):
-        shift = n * (span_ns + period_ns)
+    for n, shift in enumerate(shifts):
         for k, frame in enumerate(frames):
             stamp = frame.stamp_ns + shift
             answered += stamp in rec.objects

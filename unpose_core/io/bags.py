@@ -29,6 +29,17 @@ Storage = Literal["mcap", "sqlite3"]
 _MSG_PACKAGES = ("unpose_msgs", "tf2_msgs", "vision_msgs")
 
 
+def loop_shifts(first_ns: int, last_ns: int, count: int, loops: int) -> list[int]:
+    """Time shift of each pass of frames played ``loops`` times (the first shift is 0).
+
+    ``count`` evenly spaced frames from ``first_ns`` to ``last_ns``; each pass starts one frame period
+    after the last ended.
+    """
+    span = last_ns - first_ns
+    period = span // max(count - 1, 1)
+    return [k * (span + period) for k in range(max(loops, 1))]
+
+
 def msg_definition_dirs() -> list[Path]:
     """Where the .msg files of our packages are looked for, first match wins.
 

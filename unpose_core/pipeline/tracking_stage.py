@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 
 from unpose_core.gaussians.field import GaussianArrays, GaussianField
 from unpose_core.gaussians.mapping import Keyframe
-from unpose_core.geometry.pointcloud import backproject_pixels, invert
+from unpose_core.geometry.pointcloud import invert, pixels_to_points
 from unpose_core.pipeline import keyframe_policy
 from unpose_core.pipeline.masked_depth import robust_mask
 from unpose_core.pipeline.records import (
@@ -264,8 +264,9 @@ class TrackingStage:
             return 1.0
         v, u = np.nonzero(np.asarray(mask).astype(bool))
         step = max(1, len(v) // 1000)  # the share of 1000 evenly spread pixels is as good as of all
-        depth = np.asarray(frame.depth)[v[::step], u[::step]]
-        ok = np.isfinite(depth) & (depth > 0)
-        pts = backproject_pixels(frame.depth, frame.intrinsics, v[::step][ok], u[::step][ok])
+        v, u = v[::step], u[::step]
+        z = np.asarray(frame.depth)[v, u]
+        ok = np.isfinite(z) & (z > 0)
+        pts = pixels_to_points(u[ok], v[ok], z[ok], frame.intrinsics)
         return keyframe_policy.measured_share(pts, T_camera_object, self.model, self._tree,
                                               self.cfg.measured_tolerance_m)
