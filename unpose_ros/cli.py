@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "overlay": ("unpose_core.eval.overlay_video", "draw a replay's poses on its frames: overlay video, contact sheet"),
     "segment": ("unpose_core.segmentation.cli", "tabletop segmenter on one RGB-D frame: labels.png and an overlay"),
     "bench": ("unpose_core.eval.bench", "run a method over the reference-view protocol and score it"),
+    "bench-frame": ("unpose_core.eval.held_out_frame", "estimate a held-out (real) frame from an N-view model"),
     "bag-info": ("unpose_core.io.bag_info", "list a bag's topics, types, counts and sync drops"),
     "bench-field": ("unpose_core.gaussians.bench", "time the Gaussian renderer and score field reconstruction"),
     "bench-tracking": ("unpose_core.tracking.bench", "time and score tracking on smooth synthetic sequences"),

@@ -92,7 +92,7 @@ def read_recording(recording: Path) -> Recording:
     return Recording(objects, models)
 
 
-def _outline(points: FloatArray, T: FloatArray, intr: CameraIntrinsics) -> list[np.ndarray]:
+def model_outline(points: FloatArray, T: FloatArray, intr: CameraIntrinsics) -> list[np.ndarray]:
     """Pixel contours of the model's silhouette: its points splatted, closed, outer boundary traced."""
     cam = transform(T, points)
     cam = cam[cam[:, 2] > 0.05]
@@ -122,7 +122,7 @@ def draw_frame(rgb: UInt8Array, intr: CameraIntrinsics, reported: Sequence[Repor
         points = models.get(obj.object_id)
         if obj.state in (0, 1) or points is None:  # no model yet: nothing to draw but the label
             continue
-        cv2.drawContours(img, _outline(points, obj.T_camera_object, intr), -1, colour, 2, cv2.LINE_AA)
+        cv2.drawContours(img, model_outline(points, obj.T_camera_object, intr), -1, colour, 2, cv2.LINE_AA)
         length = 0.5 * float(np.ptp(points, axis=0).max())
         ends = transform(obj.T_camera_object, np.vstack([np.zeros(3), np.eye(3) * length]))
         if (ends[:, 2] > 0.05).all():

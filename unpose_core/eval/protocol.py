@@ -32,7 +32,7 @@ from unpose_core.interfaces import FloatArray, RgbdFrame, UInt8Array
 from unpose_core.io.errors import DatasetError
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Collection, Sequence
 
     from unpose_core.io.bop import BopScene, GtInstance
 
@@ -104,9 +104,10 @@ class ObjectSequence:
         return centre / np.linalg.norm(centre)
 
 
-def select_references(seq: ObjectSequence, n: int, min_visib: float = REFERENCE_MIN_VISIB) -> list[int]:
-    """N reference frames surrounding the object (see module docstring), in time order."""
-    candidates = [i for i in seq.image_ids if seq.gt[i].visib_fract > min_visib]
+def select_references(seq: ObjectSequence, n: int, min_visib: float = REFERENCE_MIN_VISIB,
+                      exclude: Collection[int] = ()) -> list[int]:
+    """N reference frames surrounding the object (see module docstring), in time order; never one in ``exclude``."""
+    candidates = [i for i in seq.image_ids if seq.gt[i].visib_fract > min_visib and i not in exclude]
     if not candidates:
         msg = f"object {seq.object_id} is never more than {min_visib:.0%} visible in {seq.scene.dir}"
         raise DatasetError(msg)
