@@ -6,7 +6,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 # OpenMP threads that spin-wait starve each other on a 2-core machine (measured 20x slower mapping).
 export OMP_WAIT_POLICY ?= PASSIVE
 
-.PHONY: setup demo lint test test-slow sample-bag synthetic bench bench-lmo bench-synthetic bench-unpose clean
+.PHONY: setup demo lint test test-slow sample-bag synthetic bench bench-lmo bench-synthetic bench-unpose bench-unpose-tracking bench-ablations clean
 
 setup:
 	@./scripts/bootstrap.sh
@@ -84,22 +84,34 @@ bench: bench-lmo bench-synthetic
 
 # The headline (DESIGN.md, "Evaluation protocol"): per-frame, reference poses known and estimated,
 # 3 seeds, unpose and the baseline on every 6th LM-O / 3rd synthetic test frame, then the comparison
-# tables (out/compare_{lmo,syn}.md; `~` marks a difference within the seeds' spread).
+# tables (out/compare_{lmo,syn}.md; `~` marks a difference within the seeds' spread). It runs as one
+# part per (data set, method, object), JOBS at once with one thread each (scripts/bench_part.sh),
+# merged into out/bench_{lmo,syn}_<method>[_tracking]: the same numbers as one `unpose bench` per data
+# set, in about half the time on 2 cores.
 HEADLINE_SEEDS ?= 0 1 2
+JOBS ?= 2
+LMO_OBJECTS := 1 10 11
+SYN_IDS := 2 3 12 14 15
+PARTS := out/parts
+define run_headline
+	test -d out/syn_ycbv || $(MAKE) synthetic
+	rm -rf $(PARTS)/*_$(1)_*
+	for m in unpose baseline; do for o in $(LMO_OBJECTS); do echo lmo $$m $$o; done; \
+	    for o in $(SYN_IDS); do echo syn $$m $$o; done; done | \
+	    VENV=$(VENV) SHARED=$(SHARED) SEEDS="$(HEADLINE_SEEDS)" ESTIMATION=$(1) PARTS=$(PARTS) \
+	    xargs -P $(JOBS) -L 1 ./scripts/bench_part.sh
+	for d in lmo syn; do for m in unpose baseline; do \
+	    $(PY) -m unpose_core.eval.merge $(PARTS)/$${d}_$${m}_$(1)_* --out out/bench_$${d}_$${m}$(2) > /dev/null || exit 1; \
+	done; $(PY) -m unpose_core.eval.compare out/bench_$${d}_unpose$(2) out/bench_$${d}_baseline$(2) \
+	    --out out/compare_$${d}$(2).md; done
+endef
+
 bench-unpose: setup
-	for m in unpose baseline; do $(MAKE) bench-lmo METHOD=$$m TEST_STRIDE=6 SEEDS="$(HEADLINE_SEEDS)" && \
-	    $(MAKE) bench-synthetic METHOD=$$m TEST_STRIDE=3 SEEDS="$(HEADLINE_SEEDS)" || exit 1; done
-	$(PY) -m unpose_core.eval.compare out/bench_lmo_unpose out/bench_lmo_baseline --out out/compare_lmo.md
-	$(PY) -m unpose_core.eval.compare out/bench_syn_unpose out/bench_syn_baseline --out out/compare_syn.md
+	$(call run_headline,per-frame,)
 
 # Secondary rows: the same in tracking mode.
 bench-unpose-tracking: setup
-	for m in unpose baseline; do $(MAKE) bench-lmo METHOD=$$m TEST_STRIDE=6 SEEDS="$(HEADLINE_SEEDS)" ESTIMATION=tracking && \
-	    $(MAKE) bench-synthetic METHOD=$$m TEST_STRIDE=3 SEEDS="$(HEADLINE_SEEDS)" ESTIMATION=tracking || exit 1; done
-	$(PY) -m unpose_core.eval.compare out/bench_lmo_unpose_tracking out/bench_lmo_baseline_tracking \
-	    --out out/compare_lmo_tracking.md
-	$(PY) -m unpose_core.eval.compare out/bench_syn_unpose_tracking out/bench_syn_baseline_tracking \
-	    --out out/compare_syn_tracking.md
+	$(call run_headline,tracking,_tracking)
 
 # The paper's ablations (known reference poses, per-frame, 3 seeds) against the full method.
 bench-ablations: setup

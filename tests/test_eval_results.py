@@ -151,3 +151,42 @@ def test_bench_cli_runs_seeds_and_writes_bop_files_and_a_comparison(synthetic: P
     assert compare_main([str(out), str(one), "--out", str(tmp_path / "cmp.md")]) == 0
     assert "| per-frame | known | 1 | ADD AUC |" in (tmp_path / "cmp.md").read_text()
     assert compare_main([str(tmp_path / "nothing")]) == 2
+
+
+def test_parts_run_per_object_merge_into_the_document_of_one_run(tmp_path: Path) -> None:
+    from unpose_core.eval.errors import EvalError  # noqa: PLC0415
+    from unpose_core.eval.merge import merge_results  # noqa: PLC0415
+
+    whole = _results("unpose", {1: [40.0, 44.0, 48.0], 11: [60.0, 60.0, 66.0]})
+    ape = _results("unpose", {1: [40.0, 44.0, 48.0]})
+    glue = _results("unpose", {11: [60.0, 60.0, 66.0]})
+    merged = merge_results([ape, glue])
+    assert merged.runs == whole.runs
+    assert merged.wall_seconds == pytest.approx(2 * 99.0)
+    assert summary_table(merged).split("\n")[2:] == summary_table(whole).split("\n")[2:]
+    by_seed = merge_results([_results("unpose", {1: [40.0]}, (0,)), _results("unpose", {1: [44.0]}, (1,))])
+    assert by_seed.seeds == (0, 1)
+    with pytest.raises(EvalError, match="appears in more than one part"):
+        merge_results([ape, ape])
+    with pytest.raises(EvalError, match="differ in method"):
+        merge_results([ape, _results("baseline", {11: [1.0, 2.0, 3.0]})])
+    with pytest.raises(EvalError, match="nothing to merge"):
+        merge_results([])
+
+
+def test_merge_cli_writes_the_joined_results_and_refuses_clashing_parts(tmp_path: Path,
+                                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    from unpose_core.eval.merge import main as merge_main  # noqa: PLC0415
+
+    for name, res in (("ape", _results("unpose", {1: [40.0, 44.0, 48.0]})),
+                      ("glue", _results("unpose", {11: [60.0, 60.0, 66.0]}))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "results.json").write_text(json.dumps(res.to_json(), allow_nan=True))
+    assert merge_main([str(tmp_path / "ape"), str(tmp_path / "glue"), "--out", str(tmp_path / "all"),
+                       "--overlays", "0"]) == 0
+    joined = load_results(tmp_path / "all")
+    assert sorted({r.object_id for r in joined.runs}) == [1, 11]
+    assert (tmp_path / "all" / "results.md").is_file()
+    assert merge_main([str(tmp_path / "ape"), str(tmp_path / "ape"), "--out", str(tmp_path / "bad")]) == 2
+    assert "appears in more than one part" in capsys.readouterr().out
+    assert not (tmp_path / "bad").exists()
