@@ -14,7 +14,7 @@ from unpose_msgs.msg import ObjectState
 
 from unpose_core.eval.bench import load_gt_model
 from unpose_core.io.bop import load_models_info
-from unpose_ros import demo, replay
+from unpose_ros import demo, replay, replay_scoring
 
 MODELS = SAMPLE_BAG / "models"
 NS = 1_000_000_000
@@ -66,7 +66,7 @@ def test_demo_passes_the_ground_truth_models_to_the_replay(monkeypatch: pytest.M
 
     monkeypatch.setattr(demo, "run_demo", lambda *_: {})
     monkeypatch.setattr(replay, "run_replay", fake_replay)
-    monkeypatch.setattr(replay, "report", lambda _: "")
+    monkeypatch.setattr(replay_scoring, "report", lambda _: "")
     assert demo.main(["--bag", str(SAMPLE_BAG), "--out", str(tmp_path), "--max-frames", "2", "--no-video"]) == 0
     assert seen[0].models == MODELS
     assert demo.main(["--bag", str(SAMPLE_BAG), "--out", str(tmp_path), "--no-gt-models", "--no-video"]) == 0
@@ -98,7 +98,7 @@ def test_replay_scores_against_the_bop_models_and_uses_their_symmetries() -> Non
         # From frame 3 on the glue is estimated flipped onto its 180 deg symmetry.
         glue = (gt[s][11] @ (S if i >= 3 else np.eye(4)) @ T_gt_our, ObjectState.TRACKING_OK)
         objects[s] = {1: ape, 11: glue}
-    rows = replay.score_objects(gt, objects, {}, MODELS, stamps)
+    rows = replay_scoring.score_objects(gt, objects, {}, MODELS, stamps)
     ape, glue = rows["1"], rows["11"]
     assert ape["model_points"] == glue["model_points"] == "BOP model (3000)"
     assert ape["symmetry"] == "none" and glue["symmetry"] == "discrete (1)"
@@ -110,6 +110,6 @@ def test_replay_scores_against_the_bop_models_and_uses_their_symmetries() -> Non
     assert glue["add_s_median_mm"] == pytest.approx(0.0, abs=1e-6)
     assert glue["add_s_auc"] == pytest.approx(100.0, abs=0.5)
     assert glue["adds_median_mm"] < 3.0
-    table = replay.report({"end_to_end_latency_ms": {}, "published": 8, "frames": 8, "bag": "x", "rate": 0,
+    table = replay_scoring.report({"end_to_end_latency_ms": {}, "published": 8, "frames": 8, "bag": "x", "rate": 0,
                            "play_seconds": 1.0, "frames_with_output": 8, "objects": rows, "nodes": {}})
     assert "| ADD(-S) AUC |" in table and "| BOP model (3000) | discrete (1) |" in table

@@ -118,7 +118,8 @@ def main(argv: Sequence[str] | None = None) -> int:
           + ("all messages arrived and decoded" if not bad else f"incomplete or undecodable: {bad}"))
     if args.skip_graph:
         return 1 if bad else 0
-    from unpose_ros.replay import ReplayConfig, report, run_replay  # noqa: PLC0415
+    from unpose_ros.replay import ReplayConfig, run_replay  # noqa: PLC0415
+    from unpose_ros.replay_scoring import report  # noqa: PLC0415
 
     out = args.out or Path(tempfile.mkdtemp(prefix="unpose_demo_"))
     budget = max(10.0, args.timeout - (time.monotonic() - t0) - 40.0)  # 40 s: start-up and shutdown
