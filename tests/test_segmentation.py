@@ -14,6 +14,7 @@ from conftest import SHARED_DATA
 from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.segmentation import SegmentationError, SegmenterConfig, TabletopSegmenter, TrackIdConfig
 from unpose_core.segmentation.cli import read_camera
+from unpose_core.segmentation.config import PlaneConfig
 from unpose_core.segmentation.synthetic import camera_pose, make_scene, render
 
 REALSENSE = SHARED_DATA / "realsense_frames"
@@ -105,6 +106,26 @@ def test_an_object_that_leaves_is_counted_and_a_brief_dropout_keeps_its_id(scene
     returned = segmenter.segment(render(scene, pose, noise_seed=9).depth, scene.intrinsics)
     assert len(returned.entered) == 1
     assert returned.entered[0] not in start.object_ids  # a new id, never a reused one
+
+
+def test_a_steady_camera_follows_the_plane_and_a_moved_one_searches_again(scene):
+    following = TabletopSegmenter(SegmenterConfig(plane=PlaneConfig(search_every=5)))
+    searching = TabletopSegmenter(SegmenterConfig(plane=PlaneConfig(keep_previous_fraction=0.0)))
+    for k in range(6):  # the same view, fresh sensor noise: one search, then the plane is followed ...
+        frame = render(scene, camera_pose(), noise_seed=k)
+        followed, searched = following.segment(frame.depth, frame.intrinsics), searching.segment(frame.depth,
+                                                                                                frame.intrinsics)
+        assert followed.plane is not None and searched.plane is not None
+        assert abs(followed.plane.normal @ searched.plane.normal) > 0.9999
+        assert (followed.labels == searched.labels).mean() > 0.995
+    assert searching.plane_searches == 6
+    assert following.plane_searches == 2  # ... and searched again after search_every (5) frames
+    # the camera looks at the table from somewhere else: the old plane lost its support, so a search
+    moved = render(scene, camera_pose(0.0, 70.0, 0.7), noise_seed=7)
+    result = following.segment(moved.depth, moved.intrinsics)
+    assert following.plane_searches == 3
+    assert result.plane is not None
+    assert len(result.objects) == len(scene.meshes)
 
 
 def test_frame_without_a_table_gives_empty_labels_and_wrong_sizes_raise(view):

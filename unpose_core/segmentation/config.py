@@ -58,6 +58,11 @@ class PlaneConfig:
     the largest connected region of plane inliers); drops the floor and furniture beyond the table."""
     hull_margin_m: float = 0.02
     """The table outline is grown by this much before the test."""
+    keep_previous_fraction: float = 0.9
+    """The previous frame's plane is refitted and kept, with no new search, while it holds this share of
+    the inliers it had (a camera over a table sees the same plane frame after frame); 0 = search every frame."""
+    search_every: int = 30
+    """... but a full search (RANSAC and the higher-plane step) runs at least every this many frames."""
     seed: int = 0
     """Seed of the hypothesis sampler (results are reproducible)."""
 

@@ -82,7 +82,12 @@ def ransac_plane(points: FloatArray, config: PlaneConfig, rng: np.random.Generat
     distance = sc[:, 0:1] * nm[:, 0] + sc[:, 1:2] * nm[:, 1] + sc[:, 2:3] * nm[:, 2] + offsets.astype(np.float32)
     counts = (np.abs(distance) < config.distance_m).sum(axis=0)
     best = int(np.argmax(counts))
-    normal, offset = normals[best], float(offsets[best])
+    return _refined(points, normals[best], float(offsets[best]), config, needed)
+
+
+def _refined(points: FloatArray, normal: FloatArray, offset: float, config: PlaneConfig,
+             needed: float) -> SupportPlane | None:
+    """Least-squares refits on the plane's inliers; None when fewer than ``needed`` remain."""
     inliers = np.abs(project(points, normal)[:, 0] + offset) < config.distance_m
     for _ in range(_REFINE_STEPS):
         if inliers.sum() < 3:
@@ -94,6 +99,18 @@ def ransac_plane(points: FloatArray, config: PlaneConfig, rng: np.random.Generat
     fraction = float(inliers.mean())
     normal, offset = _orient(normal, offset)
     return SupportPlane(normal, offset, fraction)
+
+
+def follow_plane(points: FloatArray, previous: SupportPlane, config: PlaneConfig) -> SupportPlane | None:
+    """The previous frame's plane refitted to this frame's samples, while it still holds its support.
+
+    It must keep ``config.keep_previous_fraction`` of the inlier share it had (and the minimum of a
+    new plane); otherwise None and the caller searches again (the camera moved far, the table left).
+    """
+    if len(points) < _MIN_SAMPLES or config.keep_previous_fraction <= 0:
+        return None
+    needed = max(config.min_inlier_fraction, config.keep_previous_fraction * previous.inlier_fraction) * len(points)
+    return _refined(points, previous.normal, previous.offset, config, needed)
 
 
 def plane_basis(normal: FloatArray) -> FloatArray:

@@ -4,7 +4,9 @@ Per frame (depth in metres and the intrinsics; colour is not needed):
 
 1. the working volume: depth within ``volume.min_depth_m``..``max_depth_m`` (and optionally a box);
 2. the support plane by RANSAC on every ``plane.stride_px``-th pixel, the previous frame's plane
-   tried as one more hypothesis, refined by least squares on its inliers;
+   tried as one more hypothesis, refined by least squares on its inliers; while the previous
+   frame's plane keeps its support it is only refitted (:func:`follow_plane`), with a full search
+   every ``plane.search_every`` frames;
 3. the table's outline: the convex hull of the largest connected region of plane inliers;
 4. the object points: full-resolution pixels between ``plane.distance_m`` and ``plane.max_height_m``
    above the plane whose foot is on the table, so the table itself, the floor and the room beyond
@@ -26,7 +28,7 @@ import numpy as np
 from unpose_core.segmentation.clusters import voxel_components
 from unpose_core.segmentation.config import SegmenterConfig
 from unpose_core.segmentation.errors import SegmentationError
-from unpose_core.segmentation.plane import plane_basis, project, ransac_plane, table_outline
+from unpose_core.segmentation.plane import follow_plane, plane_basis, project, ransac_plane, table_outline
 from unpose_core.segmentation.records import SegmentationResult, SegmentedObject, SupportPlane
 from unpose_core.segmentation.tracking_ids import IdTracker
 
@@ -52,6 +54,9 @@ class TabletopSegmenter:
         """Frames segmented since the start."""
         self._rng = np.random.default_rng(self.config.plane.seed)
         self._plane: SupportPlane | None = None
+        self.plane_searches = 0
+        """Frames whose plane came from a full search (the others followed the previous frame's plane)."""
+        self._since_search = 0
         self._rays_for: tuple[int, int, float, float, float, float] | None = None
         self._rays: Float32Array = np.zeros((0, 0, 2), dtype=np.float32)
 
@@ -88,6 +93,13 @@ class TabletopSegmenter:
         more than ``plane.min_table_extent_m`` (wider than an object's top).
         """
         cfg = self.config.plane
+        if self._plane is not None and self._since_search + 1 < max(cfg.search_every, 1):
+            kept = follow_plane(samples, self._plane, cfg)
+            if kept is not None:
+                self._since_search += 1
+                return kept
+        self.plane_searches += 1
+        self._since_search = 0
         plane = ransac_plane(samples, cfg, self._rng, self._plane)
         for _ in range(1 if cfg.highest else 0):  # one step up: floor -> table, not table -> box lid
             if plane is None:

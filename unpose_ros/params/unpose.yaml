@@ -81,6 +81,8 @@
         distance_m: 0.012        # table points are within this of the plane; objects start above it
         max_height_m: 0.6
         within_table: true       # only points above the table's outline (not the floor beyond it)
+        keep_previous_fraction: 0.9  # refit last frame's plane while it keeps 90 % of its inliers (no search)
+        search_every: 30         # ... with a full plane search at least every 30 frames
       cluster:
         voxel_m: 0.006           # Euclidean clustering tolerance (touching 26-neighbour voxels)
         min_pixels: 300          # smaller clusters are noise
