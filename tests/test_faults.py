@@ -100,10 +100,14 @@ def test_bad_camera_info_is_counted_and_the_tracking_node_keeps_running(ros_env:
         time.sleep(1.0)
         for k, bad in enumerate(bad_ks):
             probe.publish_frame(f, f.stamp_ns + k * 100 * MS, info=_bad_info(f.intrinsics, bad))
+            # One at a time: on a loaded machine three frames in a burst can overflow the node's input
+            # queues (a transport drop, not what this test is about).
+            assert probe.spin_until(lambda n=k + 1: probe.counter("unpose_tracking", "frames.bad_camera_info") >= n
+                                    and probe.counter("unpose_tracking", "frames.bad") >= n, 30), probe.stats
         good = f.stamp_ns + 10 * 100 * MS
         probe.publish_frame(frames[1], good)
         assert probe.spin_until(lambda: good in _stamps(objects), 60), "no output after bad camera_info"
-        assert probe.spin_until(lambda: probe.counter("unpose_tracking", "frames.bad_camera_info") >= 3, 10)
+        assert probe.counter("unpose_tracking", "frames.bad_camera_info") == 3
         assert proc.poll() is None
     finally:
         rc = stop(proc)
