@@ -90,6 +90,7 @@ def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: 
         for frame in frames[1:]:
             probe.publish_frame(frame)
             probe.spin_until(lambda s=frame.stamp_ns: any(cv.stamp_to_ns(o.header.stamp) == s for o in objects), 30)
+        probe.spin_until(lambda: bool(tf) and bool(pose), 15)  # /tf may arrive after the last ObjectArray
     finally:
         launch.send_signal(signal.SIGINT)
         rc = launch.wait(timeout=60)
