@@ -38,12 +38,12 @@ from unpose_core.io.errors import DatasetError
 from unpose_core.segmentation.tabletop import TabletopSegmenter
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
+    from collections.abc import Mapping, Sequence
 
     import numpy.typing as npt
 
     from unpose_core.eval.results import PoseErrors
-    from unpose_core.interfaces import UInt8Array
+    from unpose_core.interfaces import CameraIntrinsics, FloatArray, UInt8Array
 
 log = logging.getLogger(__name__)
 MaskSource = Literal["dataset", "segmenter"]
@@ -166,16 +166,13 @@ def markdown(cfg: HeldOutConfig, estimates: Sequence[FrameEstimate]) -> str:
     return "\n".join(rows)
 
 
-def draw(rgb: UInt8Array, cfg: HeldOutConfig, estimates: Sequence[FrameEstimate], source: MaskSource) -> UInt8Array:
+def draw(rgb: UInt8Array, intr: CameraIntrinsics, gt_poses: Mapping[int, FloatArray],
+         model_points: Mapping[int, FloatArray], estimates: Sequence[FrameEstimate], source: MaskSource) -> UInt8Array:
     """The frame with each object's ground-truth outline (white) and estimated outline (green / red)."""
-    scene = BopScene(cfg.scene_dir)
-    intr = scene.intrinsics(cfg.frame)
-    infos = load_models_info(cfg.scene_dir.parent.parent / "models")
     img = np.ascontiguousarray(rgb.copy())
-    gts = {g.object_id: g for g in scene.ground_truth(cfg.frame)}
     for e in (e for e in estimates if e.mask_source == source):
-        points = load_gt_model(cfg.scene_dir.parent.parent / "models", e.object_id, infos[e.object_id]).points
-        cv2.drawContours(img, model_outline(points, gts[e.object_id].T_camera_object, intr), -1, (255, 255, 255), 1)
+        points = model_points[e.object_id]
+        cv2.drawContours(img, model_outline(points, gt_poses[e.object_id], intr), -1, (255, 255, 255), 1)
         if e.T_camera_object is not None:
             colour = (40, 220, 40) if e.within_tenth_diameter else (230, 40, 40)
             cv2.drawContours(img, model_outline(points, np.asarray(e.T_camera_object), intr), -1, colour, 2)
@@ -210,9 +207,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     (args.out / "results.json").write_text(json.dumps(doc, indent=1, default=float))
     table = markdown(cfg, estimates)
     (args.out / "results.md").write_text(table + "\n")
-    rgb = BopScene(cfg.scene_dir).rgb(cfg.frame)
+    scene = BopScene(cfg.scene_dir)  # the overlays: each model's points loaded once for every mask source
+    models_dir = cfg.scene_dir.parent.parent / "models"
+    infos = load_models_info(models_dir)
+    points = {o: load_gt_model(models_dir, o, infos[o]).points for o in cfg.objects}
+    gt_poses = {g.object_id: g.T_camera_object for g in scene.ground_truth(cfg.frame)}
+    rgb, intr = scene.rgb(cfg.frame), scene.intrinsics(cfg.frame)
     for source in cfg.masks:
         path = args.out / f"overlay_{source}.png"
-        cv2.imwrite(str(path), cv2.cvtColor(draw(rgb, cfg, estimates, source), cv2.COLOR_RGB2BGR))
+        cv2.imwrite(str(path), cv2.cvtColor(draw(rgb, intr, gt_poses, points, estimates, source), cv2.COLOR_RGB2BGR))
     print(table)  # noqa: T201
     return 0
