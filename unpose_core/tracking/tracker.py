@@ -17,6 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from unpose_core.tracking.errors import TrackingError
+from unpose_core.tracking.guided import GuidedFitConfig, fit_near_guess
 from unpose_core.tracking.icp import IcpConfig, ModelIcp
 from unpose_core.tracking.observation import ObjectObservation, observe
 from unpose_core.tracking.refine import IcpRefiner, PoseRefiner, RenderRefineConfig, RenderRefiner
@@ -25,6 +26,8 @@ from unpose_core.tracking.scoring import score_poses
 from unpose_core.tracking.types import ObjectModel, TrackingState, TrackResult
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     import numpy.typing as npt
 
     from unpose_core.gaussians.field import GaussianField
@@ -54,6 +57,13 @@ class TrackerConfig:
     """Fewer masked pixels with depth: no estimate this frame."""
     max_observed_points: int = 3000
     """Observed cloud budget."""
+    guided: GuidedFitConfig | None = field(default_factory=GuidedFitConfig)
+    """An independent guess (odometry, forward kinematics) is refined with its rotation as a prior
+    (:mod:`unpose_core.tracking.guided`) instead of by free ICP; None = free ICP from it."""
+    min_guided_inlier_ratio: float = 0.3
+    """Health (a) of a guided fit: the guess vouches for the rotation, so a young model that explains only
+    part of a new side still places it (LM-O references at their true pose: 0.31-0.62; the backend's
+    verification is the gate before fusion)."""
     velocity_damping: float = 0.7
     """Share of the last inter-frame motion the prediction repeats (1 = constant velocity)."""
     seed: int = 0
@@ -121,9 +131,18 @@ class Tracker:
         return (inliers >= self.cfg.min_inlier_ratio
                 and discrepancy <= self.cfg.max_discrepancy_fraction * max(self.model.diameter, 1e-3))
 
-    def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> TrackResult:
-        """Estimate the object's pose in ``frame`` given its instance ``mask``."""
+    def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *,
+              guess: FloatArray | None = None, other_guesses: Sequence[FloatArray] = ()) -> TrackResult:
+        """Estimate the object's pose in ``frame`` given its instance ``mask``.
+
+        ``guess``: an independent ``T_camera_object`` (odometry, forward kinematics) to start from: fitted
+        with its rotation as a prior (:mod:`unpose_core.tracking.guided`); when that fit is not healthy,
+        global registration (the guess among its candidates). ``other_guesses``: more independent guesses
+        of the same view (the same odometry through another keyframe), fitted too; the best-scoring fit wins.
+        """
         t0 = time.perf_counter()
+        if guess is not None:
+            self.reset(guess)
         self.frames += 1
         try:
             obs = observe(frame, mask, min_pixels=self.cfg.min_pixels, max_points=self.cfg.max_observed_points,
@@ -137,7 +156,14 @@ class Tracker:
                                seconds=time.perf_counter() - t0, reason=str(err))
         self._last_points = obs.points
         pred = self.predict()
-        if pred is not None and self.state == TrackingState.OK:
+        if guess is not None and self.cfg.guided is not None:
+            fit = self._guided_fit(obs, [guess, *other_guesses], self.cfg.guided)
+            if fit is not None:
+                T, score, inliers, disc = fit
+                self._T_prev = None  # the guess, not the motion model, placed it
+                return self._accept(T, score, inliers, disc, registered=False, t0=t0)
+            log.debug("guided fit failed: re-registering")
+        elif pred is not None and self.state == TrackingState.OK:
             T = pred
             for refiner in self.refiners:
                 T = refiner.refine(frame, np.asarray(mask, bool), obs, T)
@@ -146,6 +172,18 @@ class Tracker:
                 return self._accept(T, score, inliers, disc, registered=False, t0=t0)
             log.debug("track check failed (inliers %.2f, discrepancy %.1f mm): re-registering", inliers, disc * 1e3)
         return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0)
+
+    def _guided_fit(self, obs: ObjectObservation, guesses: Sequence[FloatArray],
+                    cfg: GuidedFitConfig) -> tuple[FloatArray, float, float, float] | None:
+        """(pose, score, inliers, discrepancy) of the best healthy fit near one of ``guesses``, or None."""
+        best = None
+        for g in guesses:
+            T = fit_near_guess(self.icp, obs.points, g, cfg)
+            score, inliers, disc = self.health(obs, T)
+            healthy = inliers >= self.cfg.min_guided_inlier_ratio and self._healthy(1.0, disc)
+            if healthy and (best is None or score > best[1]):
+                best = (T, score, inliers, disc)
+        return best
 
     def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> TrackResult:
         """Global registration regardless of the state (first frame, or a forced relocalization)."""

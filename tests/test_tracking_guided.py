@@ -1,0 +1,75 @@
+"""A view placed from an independent guess: its rotation as a prior, its position from the cloud."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+from test_tracking import mesh, model, pose_error, random_pose, view  # noqa: F401  (fixtures)
+
+from unpose_core.tracking import ObjectModel, TrackerConfig, TrackingState, observe
+from unpose_core.tracking.guided import GuidedFitConfig, fit_near_guess
+from unpose_core.tracking.icp import ModelIcp
+
+if TYPE_CHECKING:
+    from unpose_core.sim.mesh import TexturedMesh
+
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
+
+
+def drifted(T: np.ndarray, shift_m: tuple[float, float, float], turn_deg: float, seed: int = 0) -> np.ndarray:
+    """``T`` moved by ``shift_m`` and turned by ``turn_deg`` about a random axis through the camera."""
+    axis = np.random.default_rng(seed).normal(size=3)
+    out = np.eye(4)
+    out[:3, :3] = Rotation.from_rotvec(np.deg2rad(turn_deg) * axis / np.linalg.norm(axis)).as_matrix()
+    out[:3, 3] = shift_m
+    return out @ T
+
+
+def test_the_fit_corrects_the_guess_position_and_keeps_its_rotation(mesh: TexturedMesh,  # noqa: F811
+                                                                    model: ObjectModel) -> None:  # noqa: F811
+    T_true = random_pose(3)
+    frame, mask = view(mesh, T_true)
+    obs = observe(frame, mask, max_points=3000)
+    guess = drifted(T_true, (0.04, -0.02, 0.03), 2.0)
+    assert pose_error(guess, T_true)[0] > 40.0
+
+    fixed = fit_near_guess(ModelIcp(model), obs.points, guess, GuidedFitConfig(rotation_sigma_deg=0.0))
+    assert np.allclose(fixed[:3, :3], guess[:3, :3])  # rotation held
+    assert pose_error(fixed, T_true)[0] < 10.0  # the 5.4 cm offset is gone, but for what the 2 deg leave
+
+    free = fit_near_guess(ModelIcp(model), obs.points, guess, GuidedFitConfig(rotation_sigma_deg=3.0))
+    t_mm, r_deg = pose_error(free, T_true)
+    assert t_mm < 4.0
+    assert r_deg < 1.0  # an L-shape constrains its rotation: the data pulls the guess's 2 deg back
+
+
+def test_the_prior_holds_a_rotation_the_surface_does_not_constrain() -> None:
+    """A sphere's spin is free: the fit keeps the guess's rotation (free ICP would keep whatever it slides to)."""
+    pts = Rotation.random(4000, random_state=1).apply([0.04, 0.0, 0.0])
+    sphere = ObjectModel.from_points(pts, np.full((len(pts), 3), 128, np.uint8))
+    T_true = np.eye(4)
+    T_true[:3, 3] = [0.02, -0.01, 0.5]
+    obs_pts = pts[pts[:, 2] < 0] @ T_true[:3, :3].T + T_true[:3, 3]  # the camera-facing half
+    guess = drifted(T_true, (0.03, 0.0, 0.02), 20.0, seed=2)
+    T = fit_near_guess(ModelIcp(sphere), obs_pts, guess, GuidedFitConfig(rotation_sigma_deg=3.0))
+    assert pose_error(T, guess)[1] < 0.5
+    assert np.linalg.norm(T[:3, :3] @ [0, 0, 0] + T[:3, 3] - T_true[:3, 3]) < 0.003  # centre found
+
+
+def test_the_tracker_places_a_view_from_a_drifted_guess(mesh: TexturedMesh, model: ObjectModel) -> None:  # noqa: F811
+    tracker = TrackerConfig().setup(model)
+    T_true = random_pose(5)
+    frame, mask = view(mesh, T_true)
+    guess = drifted(T_true, (-0.05, 0.03, 0.04), 3.0, seed=4)
+    result = tracker.track(frame, mask, guess=guess)
+    assert result.state == TrackingState.OK
+    assert not result.registered  # placed from the guess, not by a global search
+    t_mm, r_deg = pose_error(result.T_camera_object, T_true)
+    assert t_mm < 5.0 and r_deg < 1.5
+
+    # Without the guided fit, ICP from a guess 7 cm off is not healthy, and global registration runs.
+    plain = TrackerConfig(guided=None).setup(model)
+    assert plain.track(frame, mask, guess=guess).registered
