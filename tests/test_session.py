@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from test_prior_embedded_shapes import INTR, box_mesh, render_scene
 
 from unpose_core.geometry.pointcloud import rotation_angle_deg
@@ -82,3 +84,39 @@ def test_session_without_prior_starts_from_the_observation() -> None:
     assert report.num_virtual == 0
     # Default object frame: the first camera's axes at the object's centre.
     assert np.allclose(report.T_camera_object[:3, :3], np.eye(3))
+
+
+def test_views_are_placed_from_drifting_odometry_by_the_nearest_placed_keyframe() -> None:
+    """Setting "estimated" as the benchmark runs it: odometry that drifted after the first view.
+
+    The second view is placed from the drifted guess (its rotation as a prior, its position from the
+    cloud); the third is guessed from the second, whose camera pose carries the same drift, so the
+    drift cancels there, while the guess from the first view still carries it.
+    """
+    s = SessionConfig(init_iterations=20, keyframe_iterations=8).setup()
+    views = [frame_at(az) for az in (0.0, 25.0, 50.0)]
+    frames = [replace(f, stamp_ns=k * 1_000_000_000) for k, (f, _, _) in enumerate(views)]
+    T0 = views[0][2]
+    report = s.initialize(frames[0], views[0][1], np.linalg.inv(T0))
+    assert report.ok, report.reason
+    drift = np.eye(4)
+    drift[:3, :3] = Rotation.from_rotvec(np.deg2rad(6.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    drift[:3, 3] = [0.03, -0.02, 0.01]
+    odometry = [T0 @ np.linalg.inv(T) @ (np.eye(4) if k == 0 else drift) for k, (_, _, T) in enumerate(views)]
+    s.tracking.anchor_world(np.eye(4), frames[0].stamp_ns)  # the odometry's world is the first camera
+
+    outcome = s.track_outcome(frames[1], views[1][1], T_world_camera=odometry[1], force_keyframe=True)
+    assert outcome.verdict is not None and outcome.verdict.accepted, outcome.verdict
+    T1 = views[1][2]
+    assert np.linalg.norm(outcome.result.T_camera_object[:3, 3] - T1[:3, 3]) < 0.008
+    assert rotation_angle_deg(outcome.result.T_camera_object[:3, :3], T1[:3, :3]) < 4.0
+
+    T2 = views[2][2]
+    from_anchor = s.tracking.world_guess(odometry[2])
+    from_nearest = s.tracking.world_guess(odometry[2], frames[2].stamp_ns)
+    assert from_anchor is not None and from_nearest is not None
+    assert rotation_angle_deg(from_anchor[:3, :3], T2[:3, :3]) > 5.0
+    assert rotation_angle_deg(from_nearest[:3, :3], T2[:3, :3]) < 4.0
+    r = s.track(frames[2], views[2][1], T_world_camera=odometry[2])
+    assert r.state == TrackingState.OK
+    assert rotation_angle_deg(r.T_camera_object[:3, :3], T2[:3, :3]) < 4.0

@@ -2,7 +2,8 @@
 
 reconstruct: the first reference initialises the session (prior -> alignment -> field -> mapping);
 each later reference is fused as a keyframe at its known pose, or, in setting "estimated", at the
-pose the tracker finds for it (seeded with the odometry guess when there is one).
+pose the tracker finds for it (from the odometry's guess when there is one: the rotation as a prior,
+from the placed reference nearest in time; the position from the observed cloud).
 estimate: per-frame, a global registration and refinement from the model alone; tracking, the session's
 tracker, frame after frame from nothing but the model (it re-registers whenever tracking fails, which
 on LM-O's sparsely sampled test images is most frames). The model is not changed by test frames.
@@ -80,12 +81,11 @@ class UnposeMethod:
                 T_ours_c = np.linalg.inv(self.T_gt_ours) @ ref.T_object_camera
                 verdict = self.session.add_keyframe(o.frame, o.mask, invert(T_ours_c))
             else:
-                guess = None
-                if ref.odometry_T_ref0_camera is not None:  # the odometry's world is the first camera
-                    if self.session.tracking.T_world_object is None:
-                        self.session.tracking.anchor_world(np.eye(4))
-                    guess = self.session.tracking.world_guess(ref.odometry_T_ref0_camera)
-                outcome = self.session.track_outcome(o.frame, o.mask, guess=guess, force_keyframe=True)
+                if ref.odometry_T_ref0_camera is not None and self.session.tracking.T_world_object is None:
+                    # the odometry's world is the first camera
+                    self.session.tracking.anchor_world(np.eye(4), obs.frame.stamp_ns)
+                outcome = self.session.track_outcome(o.frame, o.mask, T_world_camera=ref.odometry_T_ref0_camera,
+                                                     force_keyframe=True)
                 verdict = outcome.verdict  # type: ignore[assignment]  # None: not located
             log.info("reference %d: %s", o.im_id, "fused" if verdict is not None and verdict.accepted
                      else f"left out ({'not located' if verdict is None else verdict.reason})")

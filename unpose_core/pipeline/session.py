@@ -194,7 +194,10 @@ class ObjectSession:
 
     def offer(self, candidate: KeyframeCandidate) -> Verdict:
         """Backend (verify, pose graph) then mapping, as the graph does with a keyframe candidate."""
-        candidate = replace(candidate, keyframe_id=self._unique_id(candidate.stamp_ns))
+        unique_id = self._unique_id(candidate.stamp_ns)
+        if unique_id != candidate.keyframe_id:
+            self.tracking.rename_keyframe(candidate.keyframe_id, unique_id)
+        candidate = replace(candidate, keyframe_id=unique_id)
         verdict, poses = self.backend.offer(candidate)
         self.verdicts.append((candidate.stamp_ns, verdict))
         if not verdict.accepted or poses is None:
@@ -228,12 +231,18 @@ class ObjectSession:
         self._publish_model()
 
     def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *, add_keyframes: bool | None = None,
-              guess: FloatArray | None = None) -> TrackResult:
-        """Pose of the object in ``frame``; the policy's proposals are verified and fused."""
-        return self.track_outcome(frame, mask, add_keyframes=add_keyframes, guess=guess).result
+              guess: FloatArray | None = None, T_world_camera: FloatArray | None = None) -> TrackResult:
+        """Pose of the object in ``frame``; the policy's proposals are verified and fused.
+
+        ``guess``: an independent ``T_camera_object``; ``T_world_camera``: the camera's odometry / TF pose,
+        from which the tracking stage makes the guess (:meth:`TrackingStage.world_guess`).
+        """
+        return self.track_outcome(frame, mask, add_keyframes=add_keyframes, guess=guess,
+                                  T_world_camera=T_world_camera).result
 
     def track_outcome(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *, add_keyframes: bool | None = None,
-                      guess: FloatArray | None = None, force_keyframe: bool = False) -> TrackOutcome:
+                      guess: FloatArray | None = None, T_world_camera: FloatArray | None = None,
+                      force_keyframe: bool = False) -> TrackOutcome:
         """:meth:`track` with the whole outcome (proposal, relocalization, the backend's verdict).
 
         ``force_keyframe`` proposes the frame whatever the policy says (the graph's ``capture_keyframe``);
@@ -242,8 +251,8 @@ class ObjectSession:
         if not self.tracking.ready:
             msg = "initialize() must run before track()"
             raise SessionError(msg)
-        outcome = self.tracking.track(frame, mask, guess=guess, propose_keyframes=add_keyframes,
-                                      force_keyframe=force_keyframe)
+        outcome = self.tracking.track(frame, mask, guess=guess, T_world_camera=T_world_camera,
+                                      propose_keyframes=add_keyframes, force_keyframe=force_keyframe)
         if outcome.request is not None:
             answer = self.backend.relocalize(outcome.request)
             if answer is not None:

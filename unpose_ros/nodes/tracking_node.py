@@ -305,17 +305,16 @@ class TrackingNode(UnposeNode):
         self.stats.inc("objects.id_swaps", len(report.swaps))
         return report
 
-    def _world_guess(self, track: ObjectTrack, T_wc: FloatArray | None, camera_frame: str) -> FloatArray | None:
-        """The stage's pose for a camera at ``T_wc``; anchored once, by the camera's TF pose at the first view."""
+    def _anchor_world(self, track: ObjectTrack, T_wc: FloatArray | None, camera_frame: str) -> None:
+        """Anchor the object in the world once, by the camera's TF pose at the first view."""
         stage = track.stage
         if stage.T_world_object is None and T_wc is not None and self.tf is not None:
             poses = self._keyframe_poses.get(stage.object_id)
             if poses is not None and FIRST_KEYFRAME_ID in poses.poses:
                 try:
-                    stage.anchor_world(self.tf.lookup(self.world_frame, camera_frame, poses.stamp_ns))
+                    stage.anchor_world(self.tf.lookup(self.world_frame, camera_frame, poses.stamp_ns), poses.stamp_ns)
                 except TransformError as err:
                     self.stats.inc(f"tf.first_view_{err.reason}")
-        return None if T_wc is None else stage.world_guess(T_wc)
 
     def _track(self, object_id: int, frame: RgbdFrame, camera_frame: str, T_wc: FloatArray | None, *,
                capture: bool, swapped: bool = False) -> ObjectState:
@@ -327,9 +326,12 @@ class TrackingNode(UnposeNode):
                                              covariance=None, confidence=0.0, model_version=0, num_keyframes=0,
                                              bbox=None)
             mask = frame.labels == object_id if frame.labels is not None else np.zeros(frame.depth.shape, bool)
-            guess = self._world_guess(track, T_wc, camera_frame) if self.tf_mode != "none" else None
+            T_wc_used = None
+            if self.tf_mode != "none":
+                self._anchor_world(track, T_wc, camera_frame)
+                T_wc_used = T_wc
             t0 = time.perf_counter()
-            outcome = self._estimate(track, frame, mask, guess, capture=capture)
+            outcome = self._estimate(track, frame, mask, T_wc_used, capture=capture)
             self.stats.timing("track", time.perf_counter() - t0)
         result = outcome.result
         self.stats.inc(f"track.state.{result.state.name.lower()}")
@@ -348,15 +350,19 @@ class TrackingNode(UnposeNode):
             self.publish(self._pose_pub(object_id), state.pose)
         return state
 
-    def _estimate(self, track: ObjectTrack, frame: RgbdFrame, mask: np.ndarray, guess: FloatArray | None, *,
+    def _estimate(self, track: ObjectTrack, frame: RgbdFrame, mask: np.ndarray, T_wc: FloatArray | None, *,
                   capture: bool) -> TrackOutcome:
-        """The stage's call for this frame (under the track lock), with a relocalization round trip."""
+        """The stage's call for this frame (under the track lock), with a relocalization round trip.
+
+        ``T_wc``: the camera's TF pose where TF is used; the stage makes the object's guess from it.
+        """
         stage = track.stage
         if self.per_frame:
             return TrackOutcome(stage.register(frame, mask))
-        if guess is not None and self.tf_mode == "exact":
+        guess = None if T_wc is None or self.tf_mode != "exact" else stage.world_guess(T_wc)
+        if guess is not None:
             return stage.at_pose(frame, mask, guess, force_keyframe=capture)
-        outcome = stage.track(frame, mask, guess=guess, force_keyframe=capture)
+        outcome = stage.track(frame, mask, T_world_camera=T_wc, force_keyframe=capture)
         if outcome.request is None or frame.stamp_ns - track.last_request_ns < self.request_interval_ns:
             return TrackOutcome(outcome.result) if outcome.request is not None else outcome
         track.last_request_ns = frame.stamp_ns
