@@ -15,6 +15,7 @@ from unpose_core.pipeline.identity import IdentityConfig
 from unpose_core.pipeline.masked_depth import MaskCleaningConfig
 from unpose_core.prior.alignment import AlignmentConfig
 from unpose_core.tracking import TrackerConfig
+from unpose_core.tracking.symmetry import SymmetryConfig
 
 if TYPE_CHECKING:
     from unpose_core.pipeline.session import ObjectSession
@@ -124,6 +125,9 @@ class SessionConfig:
     model_min_opacity: float = 0.5
     """Gaussians at least this opaque make the tracking model's points."""
     model_max_points: int = 6000
+    symmetry: SymmetryConfig | None = field(default_factory=SymmetryConfig)
+    """Symmetries of each model version (:mod:`unpose_core.tracking.symmetry`), published with the pose; a
+    tracked pose is kept on the branch of the last one among the appearance-equivalent solutions. None = off."""
     seed: int = 0
 
     def setup(self, prior: MultiViewPrior | None = None) -> ObjectSession:

@@ -36,6 +36,7 @@ from unpose_core.pipeline.records import (
 from unpose_core.tracking import ObjectModel, TrackingState, TrackResult
 from unpose_core.tracking.errors import TrackingError
 from unpose_core.tracking.observation import clean_depth
+from unpose_core.tracking.symmetry import Symmetry, closest_equivalent, detect_symmetry
 
 if TYPE_CHECKING:
     from collections.abc import Mapping
@@ -85,11 +86,20 @@ def prepared_tracking_model(record: ModelRecord, cfg: SessionConfig) -> tuple[Ob
     The tables are most of a model swap's cost; a node builds them before it takes the lock that frames wait on.
     """
     model, gaussian_field = tracking_model(record, cfg)
+    model_symmetry(model, cfg)
     tracker = cfg.tracker
     for cells in {tracker.icp.table_cells_per_diameter, tracker.registration.quick_icp.table_cells_per_diameter,
                   tracker.registration.icp.table_cells_per_diameter}:
         model.closest_points(cells)
     return model, gaussian_field
+
+
+def model_symmetry(model: ObjectModel, cfg: SessionConfig) -> Symmetry:
+    """The model's symmetries (detected once per model, kept with it); none when detection is off."""
+    sym_cfg = cfg.symmetry
+    if sym_cfg is None:
+        return Symmetry()
+    return model.derived(("symmetry", sym_cfg), lambda: detect_symmetry(model, sym_cfg))
 
 
 _PENDING_WORLD_CAMERAS = 8
@@ -116,6 +126,11 @@ class TrackingStage:
         """Keyframe id -> (stamp, ``T_world_camera`` at capture) where the camera's world pose was known."""
         self.last_rejected_share = 0.0
         """Share of the last frame's valid masked pixels the robust mask removed."""
+        self.symmetry = Symmetry()
+        """The current model's symmetries (what ObjectState publishes)."""
+        self._last_output: FloatArray | None = None
+        self.branch_keeps = 0
+        """Tracked poses moved back onto the last output's branch (a symmetric jump that was not published)."""
 
     @property
     def ready(self) -> bool:
@@ -140,6 +155,7 @@ class TrackingStage:
         else:
             self.tracker.set_model(obj_model, gaussian_field)
         self.model, self.version, self._tree = obj_model, record.version, cKDTree(obj_model.points)
+        self.symmetry = model_symmetry(obj_model, self.cfg)
         return True
 
     def set_keyframe_poses(self, poses: KeyframePosesRecord | Mapping[int, FloatArray]) -> None:
@@ -188,8 +204,28 @@ class TrackingStage:
 
     def reset(self, T_camera_object: FloatArray | None = None) -> None:
         """Forget the motion (and the pose, unless one is given)."""
+        self._last_output = None
         if self.tracker is not None:
             self.tracker.reset(T_camera_object)
+
+    def _keep_branch(self, result: TrackResult, *, guessed: bool = False) -> TrackResult:
+        """A tracked pose on the last output's branch among its symmetric equivalents (same view, no jump).
+
+        ``guessed``: an independent guess (odometry, TF) placed the pose; it, not the last output, says
+        which branch (a keyframe far from the last output may be turned more than half a symmetry).
+        """
+        T = result.T_camera_object
+        if result.state != TrackingState.OK or T is None:
+            return result
+        if not guessed and self._last_output is not None and (self.symmetry.discrete or self.symmetry.continuous_axes):
+            kept = closest_equivalent(T, self._last_output, self.symmetry)
+            if not np.allclose(kept, T):
+                self.branch_keeps += 1
+                if self.tracker is not None:
+                    self.tracker.T_camera_object = kept  # go on tracking from the published branch
+                result = replace(result, T_camera_object=kept)
+        self._last_output = result.T_camera_object
+        return result
 
     def clean(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> npt.NDArray[np.bool_]:
         """The mask's robust object surface (:mod:`unpose_core.pipeline.masked_depth`); share rejected kept."""
@@ -228,6 +264,7 @@ class TrackingStage:
         except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
             result = TrackResult(tracker.T_camera_object, TrackingState.LOST, 0.0, 0.0, float("inf"),
                                  reason=f"{type(err).__name__}: {err}")
+        result = self._keep_branch(result, guessed=guess is not None)
         outcome = self._outcome(frame, mask, result, guess, propose_keyframes, force_keyframe)
         if outcome.candidate is not None and T_world_camera is not None:
             self.world_cameras[outcome.candidate.keyframe_id] = (frame.stamp_ns, T_world_camera)
@@ -266,7 +303,7 @@ class TrackingStage:
             tracker.reset(None)
             tracker.state = TrackingState.LOST
             return TrackOutcome(failed, notes=("relocalization_rejected",))
-        outcome = self._outcome(frame, mask, retried, None, None, force=False)
+        outcome = self._outcome(frame, mask, self._keep_branch(retried), None, None, force=False)
         return replace(outcome, notes=("relocalized",))
 
     def _outcome(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], result: TrackResult,
