@@ -94,3 +94,20 @@ def test_point_cloud2_carries_xyz_rgb_and_extra_fields() -> None:
     np.testing.assert_array_equal(back["radius"], radius)
     with pytest.raises(ValueError, match="rgb has 3 rows for 50 points"):
         cv.point_cloud2(xyz, 0, "f", rgb=rgb[:3])
+
+
+def test_symmetry_message_roundtrip() -> None:
+    from unpose_core.tracking.symmetry import Symmetry, SymmetryElement  # noqa: PLC0415
+    from unpose_ros.nodes import messages  # noqa: PLC0415
+
+    flip = np.eye(4)
+    flip[:3, :3] = Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix()
+    flip[:3, 3] = [0.0, 0.02, -0.01]
+    sym = Symmetry((SymmetryElement(flip, 0.97, False),), ((np.array([0.0, 0.0, 1.0]), np.array([0.01, 0.0, 0.0])),),
+                   (True,))
+    msg = messages.symmetry_msg(7, 3, sym)
+    assert (msg.object_id, msg.model_version, msg.kind) == (7, 3, "continuous")
+    back = messages.symmetry_from_msg(msg)
+    assert np.allclose(back.discrete[0].T, flip) and not back.discrete[0].appearance
+    assert np.allclose(back.continuous_axes[0][0], [0, 0, 1]) and np.allclose(back.continuous_axes[0][1], [0.01, 0, 0])
+    assert back.continuous_appearance == (True,)

@@ -15,7 +15,7 @@ from sensor_msgs.msg import Image
 from tf2_msgs.msg import TFMessage
 from unpose_msgs.msg import GaussianField as GaussianFieldMsg
 from unpose_msgs.msg import Keyframe as KeyframeMsg
-from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState, PriorViews
+from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState, ObjectSymmetry, PriorViews
 
 from unpose_core.gaussians.field import GaussianField
 from unpose_core.pipeline import PriorStage, SessionConfig
@@ -79,6 +79,7 @@ def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: 
     poses = probe.watch("/unpose/keyframe_poses", KeyframePoses, LATCHED)
     pose = probe.watch(f"/unpose/object_{OBJECT}/pose", PoseStamped)
     tf = probe.watch("/tf", TFMessage)
+    symmetries = probe.watch("/unpose/symmetries", ObjectSymmetry, LATCHED)
     probe.watch_stats("unpose_tracking")
     try:
         assert probe.wait_for_readers(2, 60), "prior and tracking did not subscribe"
@@ -105,6 +106,11 @@ def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: 
     assert pose and poses and poses[-1].object_id == OBJECT and 0 in list(poses[-1].keyframe_ids)
     assert tf and tf[-1].transforms[0].child_frame_id == f"unpose/object_{OBJECT}"
     assert (tmp_path / "m" / f"object_{OBJECT}" / "field.npz").is_file()
+    # Each model version tracking took has its detected symmetry beside it.
+    assert {s.model_version for s in symmetries if s.object_id == OBJECT} >= {ok[-1].model_version}
+    last = symmetries[-1]
+    assert last.kind in ("none", "discrete", "continuous")
+    assert len(last.transforms) == len(last.transforms_look_alike) and len(last.axes) == len(last.axis_points)
 
 
 def test_composed_graph_starts_in_one_process_and_stops_on_sigterm(ros_env: dict[str, str], probe: Probe,

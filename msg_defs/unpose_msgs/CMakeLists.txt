@@ -19,6 +19,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ObjectState.msg"
   "msg/ObjectArray.msg"
   "msg/KeyframePoses.msg"
+  "msg/ObjectSymmetry.msg"
   DEPENDENCIES builtin_interfaces std_msgs geometry_msgs sensor_msgs
 )
 

@@ -15,13 +15,14 @@ from geometry_msgs.msg import Point, Pose, Quaternion, Vector3
 from std_msgs.msg import ColorRGBA
 from unpose_msgs.msg import GaussianField as GaussianFieldMsg
 from unpose_msgs.msg import Keyframe as KeyframeMsg
-from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState
+from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState, ObjectSymmetry
 from visualization_msgs.msg import Marker, MarkerArray
 
 from unpose_core.gaussians.field import GaussianArrays
 from unpose_core.gaussians.mapping import Keyframe
 from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.io.errors import ImageError
+from unpose_core.io.messages import pose_to_matrix
 from unpose_core.pipeline.records import (
     KeyframeCandidate,
     KeyframePosesRecord,
@@ -30,6 +31,7 @@ from unpose_core.pipeline.records import (
     RelocalizationRequest,
     candidate_keyframe_id,
 )
+from unpose_core.tracking.symmetry import Symmetry, SymmetryElement
 from unpose_ros import conversions as cv
 
 if TYPE_CHECKING:
@@ -236,6 +238,26 @@ def object_state(object_id: int, *, stamp_ns: int, camera_frame: str, state: int
                                orientation=Quaternion(w=1.0))
         msg.bbox_size = Vector3(x=float(size[0]), y=float(size[1]), z=float(size[2]))
     return msg
+
+
+def symmetry_msg(object_id: int, model_version: int, symmetry: Symmetry) -> ObjectSymmetry:
+    """unpose_msgs/ObjectSymmetry of a model's detected symmetries."""
+    transforms = [cv.transform_stamped_from_matrix(e.T, 0, "", "").transform for e in symmetry.discrete]
+    return ObjectSymmetry(
+        object_id=object_id, model_version=model_version, kind=symmetry.kind, transforms=transforms,
+        transforms_look_alike=[bool(e.appearance) for e in symmetry.discrete],
+        axes=[Vector3(x=float(a[0]), y=float(a[1]), z=float(a[2])) for a, _ in symmetry.continuous_axes],
+        axis_points=[Point(x=float(p[0]), y=float(p[1]), z=float(p[2])) for _, p in symmetry.continuous_axes],
+        axes_look_alike=[bool(x) for x in symmetry.continuous_appearance])
+
+
+def symmetry_from_msg(msg: ObjectSymmetry) -> Symmetry:
+    """The :class:`Symmetry` an ObjectSymmetry carries (what a planner in Python reads back)."""
+    discrete = tuple(SymmetryElement(pose_to_matrix(t.translation, t.rotation), float("nan"), bool(same))
+                     for t, same in zip(msg.transforms, msg.transforms_look_alike, strict=True))
+    axes = tuple((np.array([a.x, a.y, a.z]), np.array([p.x, p.y, p.z])) for a, p in zip(msg.axes, msg.axis_points,
+                                                                                         strict=True))
+    return Symmetry(discrete, axes, tuple(bool(x) for x in msg.axes_look_alike))
 
 
 _STATE_COLOURS = {ObjectState.TRACKING_OK: (0.1, 0.9, 0.2), ObjectState.TRACKING_LOST: (0.9, 0.1, 0.1),

@@ -8,7 +8,8 @@ frame with this stamp a keyframe candidate, e.g. when the arm reaches a viewpoin
 Out per frame: ``unpose/objects`` (ObjectArray), ``unpose/object_<id>/pose`` (PoseStamped), ``/tf``
 (camera optical frame -> ``unpose/object_<id>``, objects in TRACKING_OK only), ``unpose/markers``;
 ``unpose/detections`` (vision_msgs/Detection3DArray of the objects in TRACKING_OK);
-``unpose/keyframe_candidates`` and ``unpose/relocalization_requests``.
+``unpose/keyframe_candidates`` and ``unpose/relocalization_requests``. Per model version:
+``unpose/symmetries`` (ObjectSymmetry, transient local: every object's latest).
 
 Camera poses from TF (``world_frame`` set): ``T_world_camera`` is looked up at each frame's stamp
 through the whole chain (``base_link -> ... -> camera_color_optical_frame``); a missing or stale
@@ -35,7 +36,7 @@ from std_msgs.msg import Header
 from tf2_msgs.msg import TFMessage
 from unpose_msgs.msg import GaussianField as GaussianFieldMsg
 from unpose_msgs.msg import Keyframe as KeyframeMsg
-from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState
+from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState, ObjectSymmetry
 from vision_msgs.msg import Detection3DArray
 from visualization_msgs.msg import MarkerArray
 
@@ -50,7 +51,7 @@ from unpose_core.pipeline.tracking_stage import prepared_tracking_model
 from unpose_core.tracking import TrackingState, TrackResult, icp_kernels
 from unpose_ros import conversions as cv
 from unpose_ros.nodes import messages
-from unpose_ros.nodes.base import UnposeNode, latched_qos, reliable_qos
+from unpose_ros.nodes.base import KeyedLatch, UnposeNode, latched_qos, reliable_qos
 from unpose_ros.nodes.detections import detections_from_states
 from unpose_ros.nodes.frames import FrameInput, count_frame_problems, decode_frame
 from unpose_ros.nodes.model_store import ModelStore
@@ -118,16 +119,9 @@ class TrackingNode(UnposeNode):
         self._answers: dict[tuple[int, int], RelocalizationAnswer] = {}
         self._keyframe_poses: dict[int, Any] = {}
         self._capture: set[int] = set()
-        self.objects_pub = self.create_publisher(ObjectArray, "unpose/objects", reliable_qos(10))
-        self.tf_pub = self.create_publisher(TFMessage, "/tf", reliable_qos(100))
-        self.markers_pub = self.create_publisher(MarkerArray, "unpose/markers", reliable_qos(10))
-        # What isaac_ros_foundationpose and most grasp pipelines read: one Detection3D per tracked object.
-        self.detections_pub = self.create_publisher(Detection3DArray, "unpose/detections", reliable_qos(10))
-        self.candidates_pub = self.create_publisher(KeyframeMsg, "unpose/keyframe_candidates", reliable_qos(10))
-        self.requests_pub = self.create_publisher(KeyframeMsg, "unpose/relocalization_requests", reliable_qos(10))
-        self.pose_pubs: dict[int, Any] = {}
         model_dir = self.param("model_dir", "", "reload models saved by mapping_node from here at start")
         depth = self.param("history_depth", 32, "transient-local history of the model topics")
+        self._create_publishers(depth)
         self.tf = None
         if self.world_frame and self.T_world_camera is None:
             cache = self.param("tf_cache_s", 60.0, "TF history kept, seconds")
@@ -165,6 +159,17 @@ class TrackingNode(UnposeNode):
             self._set_model(ModelRecord(object_id, stored.meta.version, stored.field.to_arrays(), None,
                                         stored.meta.stamp_ns))
             self.stats.inc("models.reloaded")
+
+    def _create_publishers(self, depth: int) -> None:
+        self.objects_pub = self.create_publisher(ObjectArray, "unpose/objects", reliable_qos(10))
+        self.tf_pub = self.create_publisher(TFMessage, "/tf", reliable_qos(100))
+        self.markers_pub = self.create_publisher(MarkerArray, "unpose/markers", reliable_qos(10))
+        # What isaac_ros_foundationpose and most grasp pipelines read: one Detection3D per tracked object.
+        self.detections_pub = self.create_publisher(Detection3DArray, "unpose/detections", reliable_qos(10))
+        self.candidates_pub = self.create_publisher(KeyframeMsg, "unpose/keyframe_candidates", reliable_qos(10))
+        self.requests_pub = self.create_publisher(KeyframeMsg, "unpose/relocalization_requests", reliable_qos(10))
+        self.symmetries = KeyedLatch(self, ObjectSymmetry, "unpose/symmetries", depth)
+        self.pose_pubs: dict[int, Any] = {}
 
     def _on_field(self, msg: GaussianFieldMsg) -> None:
         # Runs on an executor thread (own callback group), beside the frame worker: the swap takes the lock.
@@ -206,6 +211,8 @@ class TrackingNode(UnposeNode):
             return
         self.stats.inc("models.applied")
         self.stats.timing("model_update", time.perf_counter() - t0)
+        self.symmetries.publish(record.object_id,
+                                messages.symmetry_msg(record.object_id, record.version, stage.symmetry))
         self.get_logger().info(f"object {record.object_id}: tracking against model v{record.version} "
                                f"({len(stage.model.points)} points)")
 
