@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -23,7 +24,14 @@ from unpose_core.eval.compare import comparison_table, load_results
 from unpose_core.eval.compare import main as compare_main
 from unpose_core.eval.metrics import ReconstructionScore
 from unpose_core.eval.report import Spread, cell, summary_table
-from unpose_core.eval.results import BenchResults, FrameResult, PoseErrors, RunResult, RunSummary
+from unpose_core.eval.results import (
+    BenchResults,
+    FrameResult,
+    PoseErrors,
+    RunResult,
+    RunSummary,
+    SymmetryReport,
+)
 from unpose_core.sim.sequence import SequenceConfig, write_sequence
 
 if TYPE_CHECKING:
@@ -54,6 +62,8 @@ def _results(method: str, aucs: dict[int, list[float]], seeds: tuple[int, ...] =
 
 def test_results_round_trip_through_json() -> None:
     res = _results("unpose", {1: [50.0, 52.0, 54.0]})
+    res = replace(res, runs=(replace(res.runs[0], symmetry=SymmetryReport("discrete", 1, "discrete", 1, 2.5)),
+                             *res.runs[1:]))
     back = BenchResults.from_json(json.loads(json.dumps(res.to_json(), allow_nan=True)))
     assert back == res
     frame = res.to_json()["runs"][0]["frames"][1]  # type: ignore[index]
@@ -140,6 +150,8 @@ def test_bench_cli_runs_seeds_and_writes_bop_files_and_a_comparison(synthetic: P
     assert sorted(r["seed"] for r in doc["runs"]) == [0, 1]
     md = (out / "results.md").read_text()
     assert "Seeds 0 1: each cell is the mean [min, max] over seeds." in md
+    assert "## Symmetry (detected on the reconstruction)" in md and "## Reference poses" in md
+    assert all(r["symmetry"]["ground_truth"] == "none" for r in doc["runs"])  # the synthetic box has none listed
     files = sorted(p.name for p in tmp_path.glob("*.csv"))
     assert files == ["baseline-known-n1-seed0_syn-test.csv", "baseline-known-n1-seed1_syn-test.csv"]
     assert len(read_bop_csv(tmp_path / files[0])) == 3

@@ -46,6 +46,7 @@ from unpose_core.eval.results import (
     RunResult,
     RunSummary,
 )
+from unpose_core.eval.symmetry_report import symmetry_report
 from unpose_core.geometry.pointcloud import rotation_angle_deg
 from unpose_core.io.bop import BopScene, ModelInfo, load_models_info
 from unpose_core.io.errors import DatasetError
@@ -215,7 +216,8 @@ def _run_method(cfg: BenchConfig, spec: RunSpec, progress: tqdm, method: PoseMet
     return RunResult(seq.scene.dir.name, seq.object_id, spec.views, spec.setting, cfg.estimation, spec.seed,
                      tuple(refs), ref_errors, metrics.reconstruction_score(recon.points, gt.surface),
                      len(recon.points), recon_s, len(seq.no_depth), tuple(frames),
-                     summarize(frames, gt.info.diameter), tuple(unreadable))
+                     summarize(frames, gt.info.diameter), tuple(unreadable),
+                     symmetry_report(recon.points, recon.colors, gt.info))
 
 
 def _plan(cfg: BenchConfig) -> list[RunSpec]:

@@ -122,6 +122,40 @@ def summary_table(results: BenchResults) -> str:
     return "\n".join(lines)
 
 
+def reference_table(results: BenchResults) -> str:
+    """Per (setting, N): references kept of those offered, and their pose errors (the first is given)."""
+    lines = ["| poses | N | kept / offered | ADD mm median | ADD mm p90 | rotation deg median | rotation deg p90 |",
+             "|---|---:|---:|---:|---:|---:|---:|"]
+    for (setting, n), group in _by_setting(results.runs).items():
+        if n <= 1:
+            continue
+        later = [e.errors for r in group for e in r.reference_pose_errors if e.im_id != r.references[0]]
+        offered = sum(len(r.references) - 1 for r in group)
+        add = [1e3 * e.add for e in later]
+        rot = [e.rot_deg for e in later]
+        stats = [f"{np.percentile(v, q):.1f}" if v else "-" for v in (add, rot) for q in (50, 90)]
+        lines.append(f"| {setting} | {n} | {len(later)} / {offered} | " + " | ".join(stats) + " |")
+    return "\n".join(lines)
+
+
+def symmetry_table(results: BenchResults) -> str:
+    """Per object: the ground truth's symmetry, and what was detected on each run's reconstruction."""
+    lines = ["| object | ground truth | poses | N | detected (per seed) | axis error deg (max) |",
+             "|---|---|---|---:|---|---:|"]
+    for (setting, n), group in _by_setting(results.runs).items():
+        for obj in sorted({r.object_id for r in group}):
+            reps = [r.symmetry for r in group if r.object_id == obj and r.symmetry is not None]
+            if not reps:
+                continue
+            found = ", ".join(f"{x.detected} {x.detected_count}" if x.detected != "none" else "none" for x in reps)
+            errors = [x.axis_error_deg for x in reps if np.isfinite(x.axis_error_deg)]
+            gt = reps[0]
+            truth = "none" if gt.ground_truth == "none" else f"{gt.ground_truth} {gt.ground_truth_count}"
+            err = f"{max(errors):.1f}" if errors else "-"
+            lines.append(f"| {obj} | {truth} | {setting} | {n} | {found} | {err} |")
+    return "\n".join(lines)
+
+
 def plot_curves(results: BenchResults, path: Path) -> None:
     """Accuracy-vs-threshold curves of ADD and ADD-S, one line per (setting, N), all objects pooled."""
     import matplotlib as mpl  # noqa: PLC0415
@@ -194,7 +228,9 @@ def write_report(results: BenchResults, out: Path, overlays: int = 3) -> str:
     settings = "".join(f"\n- `{o}`" for o in results.options)
     header = (f"# {results.method} on {results.dataset}\n\nEstimation: {ESTIMATION_NOTE[results.estimation]}. "
               f"{_seed_note(results.seeds)}\n\n" + (f"Overrides:{settings}\n\n" if results.options else ""))
-    (out / "results.md").write_text(header + f"## Mean over objects\n\n{summary}\n\n## Per object\n\n{table}\n")
+    (out / "results.md").write_text(header + f"## Mean over objects\n\n{summary}\n\n## Per object\n\n{table}\n\n"
+                                    f"## Reference poses\n\n{reference_table(results)}\n\n"
+                                    f"## Symmetry (detected on the reconstruction)\n\n{symmetry_table(results)}\n")
     plot_curves(results, out / "curves.png")
     draw_overlays(results, out, overlays)
     return table

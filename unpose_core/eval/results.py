@@ -110,6 +110,26 @@ class ReferencePoseResult:
 
 
 @dataclass(frozen=True)
+class SymmetryReport:
+    """The reconstruction's detected symmetry (:mod:`unpose_core.tracking.symmetry`) beside the GT model's."""
+
+    detected: str
+    """``none``, ``discrete`` or ``continuous``."""
+    detected_count: int
+    """Discrete elements, or continuous axes."""
+    ground_truth: str
+    ground_truth_count: int
+    axis_error_deg: float
+    """Largest angle from a ground-truth symmetry axis to the nearest detected one (nan if either has none)."""
+
+    @classmethod
+    def from_json(cls, doc: Json) -> SymmetryReport:
+        """Read back ``asdict``."""
+        return cls(str(doc["detected"]), _int(doc, "detected_count"), str(doc["ground_truth"]),
+                   _int(doc, "ground_truth_count"), _num(doc, "axis_error_deg"))
+
+
+@dataclass(frozen=True)
 class RunSummary:
     """AUCs (0-100), recall (%) and timing of one run."""
 
@@ -154,6 +174,8 @@ class RunResult:
     summary: RunSummary
     skipped_unreadable: tuple[int, ...] = ()
     """Test frames whose files could not be read (left out, the run went on)."""
+    symmetry: SymmetryReport | None = None
+    """The reconstruction's symmetry against the ground truth's (None in files written before it existed)."""
 
     def to_json(self) -> Json:
         """Nested JSON object (records become objects, tuples lists)."""
@@ -163,7 +185,8 @@ class RunResult:
                 "reconstruction": asdict(self.reconstruction), "reconstruction_points": self.reconstruction_points,
                 "reconstruction_seconds": self.reconstruction_seconds, "skipped_no_depth": self.skipped_no_depth,
                 "skipped_unreadable": list(self.skipped_unreadable),
-                "frames": [f.to_json() for f in self.frames], "summary": self.summary.to_json()}
+                "frames": [f.to_json() for f in self.frames], "summary": self.summary.to_json(),
+                "symmetry": None if self.symmetry is None else asdict(self.symmetry)}
 
     @classmethod
     def from_json(cls, doc: Json) -> RunResult:
@@ -178,7 +201,8 @@ class RunResult:
             _int(doc, "reconstruction_points"), _num(doc, "reconstruction_seconds"), _int(doc, "skipped_no_depth"),
             tuple(FrameResult.from_json(f) for f in cast("list[Json]", doc["frames"])),
             RunSummary.from_json(cast("Json", doc["summary"])),
-            tuple(int(i) for i in cast("list[int]", doc.get("skipped_unreadable", []))))
+            tuple(int(i) for i in cast("list[int]", doc.get("skipped_unreadable", []))),
+            None if doc.get("symmetry") is None else SymmetryReport.from_json(cast("Json", doc["symmetry"])))
 
 
 @dataclass(frozen=True)
