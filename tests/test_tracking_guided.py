@@ -73,3 +73,29 @@ def test_the_tracker_places_a_view_from_a_drifted_guess(mesh: TexturedMesh, mode
     # Without the guided fit, ICP from a guess 7 cm off is not healthy, and global registration runs.
     plain = TrackerConfig(guided=None).setup(model)
     assert plain.track(frame, mask, guess=guess).registered
+
+
+def test_a_guess_the_tracker_agrees_with_is_refined_by_icp_and_only_a_new_one_is_fitted(
+        mesh: TexturedMesh, model: ObjectModel, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: F811
+    """Continuous tracking with a good TF costs ICP's milliseconds, not a guided fit per frame."""
+    import unpose_core.tracking.tracker as tracker_module  # noqa: PLC0415
+
+    fits = []
+
+    def counted(*args: object, **kwargs: object) -> np.ndarray:
+        fits.append(1)
+        return fit_near_guess(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(tracker_module, "fit_near_guess", counted)
+    tracker = TrackerConfig().setup(model)
+    T0 = random_pose(6)
+    poses = [drifted(T0, (0.002 * k, 0.0, 0.0), 0.5 * k, seed=7) for k in range(3)]
+    for T in poses:  # the first has no prediction to agree with: fitted; the next two agree: ICP
+        frame, mask = view(mesh, T)
+        result = tracker.track(frame, mask, guess=T)
+        assert result.state == TrackingState.OK
+        assert pose_error(result.T_camera_object, T)[0] < 3.0
+    assert len(fits) == 1
+    frame, mask = view(mesh, poses[-1])
+    tracker.track(frame, mask, guess=drifted(poses[-1], (0.05, 0.0, 0.0), 4.0))  # a guess far from the track
+    assert len(fits) == 2

@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from unpose_core.geometry.pointcloud import rotation_angle_deg
 from unpose_core.tracking.errors import TrackingError
 from unpose_core.tracking.guided import GuidedFitConfig, fit_near_guess
 from unpose_core.tracking.icp import IcpConfig, ModelIcp
@@ -60,6 +61,10 @@ class TrackerConfig:
     guided: GuidedFitConfig | None = field(default_factory=GuidedFitConfig)
     """An independent guess (odometry, forward kinematics) is refined with its rotation as a prior
     (:mod:`unpose_core.tracking.guided`) instead of by free ICP; None = free ICP from it."""
+    guess_agreement_deg: float = 2.0
+    """A guess within this (and ``guess_agreement_m``) of the tracker's prediction is refined by ICP, as the
+    prediction is: the guided fit is for guesses the tracker cannot vouch for (a new view, a lost track)."""
+    guess_agreement_m: float = 0.01
     min_guided_inlier_ratio: float = 0.3
     """Health (a) of a guided fit: the guess vouches for the rotation, so a young model that explains only
     part of a new side still places it (LM-O references at their true pose: 0.31-0.62; the backend's
@@ -135,12 +140,15 @@ class Tracker:
               guess: FloatArray | None = None, other_guesses: Sequence[FloatArray] = ()) -> TrackResult:
         """Estimate the object's pose in ``frame`` given its instance ``mask``.
 
-        ``guess``: an independent ``T_camera_object`` (odometry, forward kinematics) to start from: fitted
-        with its rotation as a prior (:mod:`unpose_core.tracking.guided`); when that fit is not healthy,
-        global registration (the guess among its candidates). ``other_guesses``: more independent guesses
-        of the same view (the same odometry through another keyframe), fitted too; the best-scoring fit wins.
+        ``guess``: an independent ``T_camera_object`` (odometry, forward kinematics) to start from. Where it
+        agrees with the tracker's own prediction (continuous tracking with a good TF) it is refined by ICP,
+        as a prediction is (milliseconds); otherwise it is fitted with its rotation as a prior
+        (:mod:`unpose_core.tracking.guided`, tens of milliseconds); when that fit is not healthy, global
+        registration (the guess among its candidates). ``other_guesses``: more independent guesses of the
+        same view (the same odometry through another keyframe), fitted too; the best-scoring fit wins.
         """
         t0 = time.perf_counter()
+        own = self.predict() if self.state == TrackingState.OK else None
         if guess is not None:
             self.reset(guess)
         self.frames += 1
@@ -155,9 +163,10 @@ class Tracker:
             return TrackResult(self.T_camera_object, self.state, 0.0, 0.0, float("inf"),
                                seconds=time.perf_counter() - t0, reason=str(err))
         self._last_points = obs.points
-        pred = self.predict()
-        if guess is not None and self.cfg.guided is not None:
-            fit = self._guided_fit(obs, [guess, *other_guesses], self.cfg.guided)
+        pred = self.predict()  # the guess, when one is given
+        guided = self.cfg.guided if guess is not None and not self._agrees(own, guess) else None
+        if guided is not None:
+            fit = self._guided_fit(obs, [np.asarray(guess), *other_guesses], guided)
             if fit is not None:
                 T, score, inliers, disc = fit
                 self._T_prev = None  # the guess, not the motion model, placed it
@@ -172,6 +181,13 @@ class Tracker:
                 return self._accept(T, score, inliers, disc, registered=False, t0=t0)
             log.debug("track check failed (inliers %.2f, discrepancy %.1f mm): re-registering", inliers, disc * 1e3)
         return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0)
+
+    def _agrees(self, own: FloatArray | None, guess: FloatArray) -> bool:
+        """True when the tracker's own prediction and an independent guess are the same pose, nearly."""
+        if own is None:
+            return False
+        return (float(np.linalg.norm(own[:3, 3] - guess[:3, 3])) <= self.cfg.guess_agreement_m
+                and rotation_angle_deg(own[:3, :3], guess[:3, :3]) <= self.cfg.guess_agreement_deg)
 
     def _guided_fit(self, obs: ObjectObservation, guesses: Sequence[FloatArray],
                     cfg: GuidedFitConfig) -> tuple[FloatArray, float, float, float] | None:
