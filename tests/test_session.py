@@ -86,12 +86,11 @@ def test_session_without_prior_starts_from_the_observation() -> None:
     assert np.allclose(report.T_camera_object[:3, :3], np.eye(3))
 
 
-def test_views_are_placed_from_drifting_odometry_by_the_nearest_placed_keyframe() -> None:
-    """Setting "estimated" as the benchmark runs it: odometry that drifted after the first view.
+def test_views_are_placed_from_drifting_odometry() -> None:
+    """Setting "estimated" as the benchmark runs it: odometry that drifted 6 deg and 4 cm after the first view.
 
-    The second view is placed from the drifted guess (its rotation as a prior, its position from the
-    cloud); the third is guessed from the second, whose camera pose carries the same drift, so the
-    drift cancels there, while the guess from the first view still carries it.
+    ICP from the drifted guess is not healthy; the guided fit (the guess's rotation as a prior, the position
+    from the cloud) places both later views, and the verification accepts them.
     """
     s = SessionConfig(init_iterations=20, keyframe_iterations=8).setup()
     views = [frame_at(az) for az in (0.0, 25.0, 50.0)]
@@ -103,20 +102,13 @@ def test_views_are_placed_from_drifting_odometry_by_the_nearest_placed_keyframe(
     drift[:3, :3] = Rotation.from_rotvec(np.deg2rad(6.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
     drift[:3, 3] = [0.03, -0.02, 0.01]
     odometry = [T0 @ np.linalg.inv(T) @ (np.eye(4) if k == 0 else drift) for k, (_, _, T) in enumerate(views)]
-    s.tracking.anchor_world(np.eye(4), frames[0].stamp_ns)  # the odometry's world is the first camera
-
-    outcome = s.track_outcome(frames[1], views[1][1], T_world_camera=odometry[1], force_keyframe=True)
-    assert outcome.verdict is not None and outcome.verdict.accepted, outcome.verdict
-    T1 = views[1][2]
-    assert np.linalg.norm(outcome.result.T_camera_object[:3, 3] - T1[:3, 3]) < 0.008
-    assert rotation_angle_deg(outcome.result.T_camera_object[:3, :3], T1[:3, :3]) < 4.0
-
-    T2 = views[2][2]
-    from_anchor = s.tracking.world_guess(odometry[2])
-    from_nearest = s.tracking.world_guess(odometry[2], frames[2].stamp_ns)
-    assert from_anchor is not None and from_nearest is not None
-    assert rotation_angle_deg(from_anchor[:3, :3], T2[:3, :3]) > 5.0
-    assert rotation_angle_deg(from_nearest[:3, :3], T2[:3, :3]) < 4.0
-    r = s.track(frames[2], views[2][1], T_world_camera=odometry[2])
-    assert r.state == TrackingState.OK
-    assert rotation_angle_deg(r.T_camera_object[:3, :3], T2[:3, :3]) < 4.0
+    s.tracking.anchor_world(np.eye(4))  # the odometry's world is the first camera
+    for k in (1, 2):
+        T = views[k][2]
+        guess = s.tracking.world_guess(odometry[k])
+        assert guess is not None and np.linalg.norm(guess[:3, 3] - T[:3, 3]) > 0.03
+        outcome = s.track_outcome(frames[k], views[k][1], T_world_camera=odometry[k], force_keyframe=True)
+        assert outcome.verdict is not None and outcome.verdict.accepted, outcome.verdict
+        assert not outcome.result.registered
+        assert np.linalg.norm(outcome.result.T_camera_object[:3, 3] - T[:3, 3]) < 0.01
+        assert rotation_angle_deg(outcome.result.T_camera_object[:3, :3], T[:3, :3]) < 6.0

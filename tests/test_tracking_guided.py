@@ -75,9 +75,9 @@ def test_the_tracker_places_a_view_from_a_drifted_guess(mesh: TexturedMesh, mode
     assert plain.track(frame, mask, guess=guess).registered
 
 
-def test_a_guess_the_tracker_agrees_with_is_refined_by_icp_and_only_a_new_one_is_fitted(
+def test_a_guess_icp_can_refine_costs_no_guided_fit_and_only_one_it_cannot_is_fitted(
         mesh: TexturedMesh, model: ObjectModel, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: F811
-    """Continuous tracking with a good TF costs ICP's milliseconds, not a guided fit per frame."""
+    """Tracking with a good TF guess every frame costs ICP's milliseconds, not a guided fit per frame."""
     import unpose_core.tracking.tracker as tracker_module  # noqa: PLC0415
 
     fits = []
@@ -89,13 +89,12 @@ def test_a_guess_the_tracker_agrees_with_is_refined_by_icp_and_only_a_new_one_is
     monkeypatch.setattr(tracker_module, "fit_near_guess", counted)
     tracker = TrackerConfig().setup(model)
     T0 = random_pose(6)
-    poses = [drifted(T0, (0.002 * k, 0.0, 0.0), 0.5 * k, seed=7) for k in range(3)]
-    for T in poses:  # the first has no prediction to agree with: fitted; the next two agree: ICP
+    for k in range(3):  # guesses 3 mm and 1 deg off: ICP refines them
+        T = drifted(T0, (0.002 * k, 0.0, 0.0), 0.5 * k, seed=7)
         frame, mask = view(mesh, T)
-        result = tracker.track(frame, mask, guess=T)
+        result = tracker.track(frame, mask, guess=drifted(T, (0.003, 0.0, 0.0), 1.0, seed=k))
         assert result.state == TrackingState.OK
         assert pose_error(result.T_camera_object, T)[0] < 3.0
+    assert not fits
+    tracker.track(frame, mask, guess=drifted(T, (0.05, 0.03, 0.04), 3.0))  # 7 cm off: ICP is not healthy
     assert len(fits) == 1
-    frame, mask = view(mesh, poses[-1])
-    tracker.track(frame, mask, guess=drifted(poses[-1], (0.05, 0.0, 0.0), 4.0))  # a guess far from the track
-    assert len(fits) == 2

@@ -2,8 +2,8 @@
 
 reconstruct: the first reference initialises the session (prior -> alignment -> field -> mapping);
 each later reference is fused as a keyframe at its known pose, or, in setting "estimated", at the
-pose the tracker finds for it (from the odometry's guess when there is one: the rotation as a prior,
-from the placed reference nearest in time; the position from the observed cloud).
+pose the tracker finds for it (from the odometry's guess when there is one: refined by ICP, or, where
+that is not healthy, fitted with the guess's rotation as a prior and its position from the cloud).
 estimate: per-frame, a global registration and refinement from the model alone; tracking, the session's
 tracker, frame after frame from nothing but the model (it re-registers whenever tracking fails, which
 on LM-O's sparsely sampled test images is most frames). The model is not changed by test frames.
@@ -83,7 +83,7 @@ class UnposeMethod:
             else:
                 if ref.odometry_T_ref0_camera is not None and self.session.tracking.T_world_object is None:
                     # the odometry's world is the first camera
-                    self.session.tracking.anchor_world(np.eye(4), obs.frame.stamp_ns)
+                    self.session.tracking.anchor_world(np.eye(4))
                 outcome = self.session.track_outcome(o.frame, o.mask, T_world_camera=ref.odometry_T_ref0_camera,
                                                      force_keyframe=True)
                 verdict = outcome.verdict  # type: ignore[assignment]  # None: not located

@@ -194,10 +194,7 @@ class ObjectSession:
 
     def offer(self, candidate: KeyframeCandidate) -> Verdict:
         """Backend (verify, pose graph) then mapping, as the graph does with a keyframe candidate."""
-        unique_id = self._unique_id(candidate.stamp_ns)
-        if unique_id != candidate.keyframe_id:
-            self.tracking.rename_keyframe(candidate.keyframe_id, unique_id)
-        candidate = replace(candidate, keyframe_id=unique_id)
+        candidate = replace(candidate, keyframe_id=self._unique_id(candidate.stamp_ns))
         verdict, poses = self.backend.offer(candidate)
         self.verdicts.append((candidate.stamp_ns, verdict))
         if not verdict.accepted or poses is None:

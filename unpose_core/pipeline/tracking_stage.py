@@ -102,10 +102,6 @@ def model_symmetry(model: ObjectModel, cfg: SessionConfig) -> Symmetry:
     return model.derived(("symmetry", sym_cfg), lambda: detect_symmetry(model, sym_cfg))
 
 
-_PENDING_WORLD_CAMERAS = 8
-"""Camera poses kept for candidates the graph has not placed yet (a few are in flight at a time)."""
-
-
 class TrackingStage:
     """Tracks one object against the latest model version."""
 
@@ -122,8 +118,6 @@ class TrackingStage:
         self._last_candidate_ns: int | None = None
         self.T_world_object: FloatArray | None = None
         """Where the (static) object is in a world frame whose camera poses are known (TF, odometry)."""
-        self.world_cameras: dict[int, tuple[int, FloatArray]] = {}
-        """Keyframe id -> (stamp, ``T_world_camera`` at capture) where the camera's world pose was known."""
         self.last_rejected_share = 0.0
         """Share of the last frame's valid masked pixels the robust mask removed."""
         self.symmetry = Symmetry()
@@ -162,45 +156,27 @@ class TrackingStage:
         """The real keyframes' current poses (from the backend), which the keyframe policy compares with."""
         items = poses.poses if isinstance(poses, KeyframePosesRecord) else poses
         self.real_keyframes = {k: np.asarray(T) for k, T in items.items() if is_real_keyframe(k)}
-        # Camera poses of candidates the backend has not (yet) placed: only the latest few can still be.
-        pending = sorted((s, k) for k, (s, _) in self.world_cameras.items() if k not in self.real_keyframes)
-        for _, k in pending[:-_PENDING_WORLD_CAMERAS]:
-            del self.world_cameras[k]
 
-    def anchor_world(self, T_world_camera_first: FloatArray, stamp_ns: int = 0) -> None:
+    def anchor_world(self, T_world_camera_first: FloatArray) -> None:
         """Fix the object in the world: the camera's world pose at the first view times the first keyframe's pose."""
         first = self.real_keyframes.get(FIRST_KEYFRAME_ID)
         if first is None:
             msg = f"object {self.object_id}: no first keyframe pose to anchor"
             raise TrackingError(msg)
-        T_wc = np.asarray(T_world_camera_first, np.float64)
-        self.T_world_object = T_wc @ invert(first)
-        self.world_cameras[FIRST_KEYFRAME_ID] = (stamp_ns, T_wc)
+        self.T_world_object = np.asarray(T_world_camera_first, np.float64) @ invert(first)
 
-    def rename_keyframe(self, old_id: int, new_id: int) -> None:
-        """A candidate's keyframe id changed on its way into the graph (frames without unique stamps)."""
-        if old_id in self.world_cameras:
-            self.world_cameras[new_id] = self.world_cameras.pop(old_id)
-
-    def world_guess(self, T_world_camera: FloatArray, stamp_ns: int | None = None) -> FloatArray | None:
+    def world_guess(self, T_world_camera: FloatArray) -> FloatArray | None:
         """``T_camera_object`` of the static object seen from a camera at ``T_world_camera`` (None before anchoring).
 
         This is how a known camera motion (an arm's forward kinematics through TF, a SLAM system's odometry)
-        becomes the tracker's starting point, or the pose itself when it is exact. With ``stamp_ns`` the
-        object is placed from the placed keyframe nearest in time (its current graph pose and the camera's
-        world pose then): odometry drifts with time, so a recent keyframe gives a better rotation than the
-        first view (LM-O references at their true poses, benchmark odometry: median 2.0-4.5 against
-        2.9-6.3 deg), though it also carries that keyframe's own placement error.
+        becomes the tracker's starting point, or the pose itself when it is exact. The object is placed
+        from the first view's anchor, not from a later keyframe: guessing through the keyframe nearest in
+        time chained one misplaced reference into every later one (synthetic bleach bottle, N = 16: all
+        15 references 5 cm off).
         """
-        T_world_object = self.T_world_object
-        placed = [] if stamp_ns is None else [(abs(s - stamp_ns), k) for k, (s, _) in self.world_cameras.items()
-                                              if k in self.real_keyframes]
-        if placed:
-            k = min(placed)[1]
-            T_world_object = self.world_cameras[k][1] @ invert(self.real_keyframes[k])
-        if T_world_object is None:
+        if self.T_world_object is None:
             return None
-        return invert(T_world_camera) @ T_world_object
+        return invert(T_world_camera) @ self.T_world_object
 
     def reset(self, T_camera_object: FloatArray | None = None) -> None:
         """Forget the motion (and the pose, unless one is given)."""
@@ -245,30 +221,20 @@ class TrackingStage:
               force_keyframe: bool = False) -> TrackOutcome:
         """Step 2 and 4 for one frame; ``guess`` is an independent ``T_camera_object`` (odometry / TF).
 
-        ``T_world_camera`` (the camera's odometry / TF pose), when no guess is given, gives two: from the
-        first view and from the placed keyframe nearest in time (:meth:`world_guess`); the tracker fits
-        both and keeps the better (LM-O, setting "estimated", seed 0: each alone was better on some
-        objects). It is kept with the frame if the frame becomes a keyframe candidate.
+        ``T_world_camera`` (the camera's odometry / TF pose) gives the guess (:meth:`world_guess`) when none
+        is given.
         """
         tracker = self._require()
-        others: list[FloatArray] = []
-        if T_world_camera is not None:
-            T_world_camera = np.asarray(T_world_camera, np.float64)
-            if guess is None:
-                guess = self.world_guess(T_world_camera)
-                near = self.world_guess(T_world_camera, frame.stamp_ns)
-                others = [] if near is None or guess is None or np.allclose(near, guess) else [near]
+        if guess is None and T_world_camera is not None:
+            guess = self.world_guess(np.asarray(T_world_camera, np.float64))
         mask = self.clean(frame, mask)
         try:
-            result = tracker.track(frame, mask, guess=guess, other_guesses=others)
+            result = tracker.track(frame, mask, guess=guess)
         except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
             result = TrackResult(tracker.T_camera_object, TrackingState.LOST, 0.0, 0.0, float("inf"),
                                  reason=f"{type(err).__name__}: {err}")
         result = self._keep_branch(result, guessed=guess is not None)
-        outcome = self._outcome(frame, mask, result, guess, propose_keyframes, force_keyframe)
-        if outcome.candidate is not None and T_world_camera is not None:
-            self.world_cameras[outcome.candidate.keyframe_id] = (frame.stamp_ns, T_world_camera)
-        return outcome
+        return self._outcome(frame, mask, result, guess, propose_keyframes, force_keyframe)
 
     def at_pose(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray, *,
                 force_keyframe: bool = False) -> TrackOutcome:

@@ -27,8 +27,6 @@ from unpose_core.tracking.scoring import score_poses
 from unpose_core.tracking.types import ObjectModel, TrackingState, TrackResult
 
 if TYPE_CHECKING:
-    from collections.abc import Sequence
-
     import numpy.typing as npt
 
     from unpose_core.gaussians.field import GaussianField
@@ -59,12 +57,11 @@ class TrackerConfig:
     max_observed_points: int = 3000
     """Observed cloud budget."""
     guided: GuidedFitConfig | None = field(default_factory=GuidedFitConfig)
-    """An independent guess (odometry, forward kinematics) is refined with its rotation as a prior
-    (:mod:`unpose_core.tracking.guided`) instead of by free ICP; None = free ICP from it."""
-    guess_agreement_deg: float = 2.0
-    """A guess within this (and ``guess_agreement_m``) of the tracker's prediction is refined by ICP, as the
-    prediction is: the guided fit is for guesses the tracker cannot vouch for (a new view, a lost track)."""
-    guess_agreement_m: float = 0.01
+    """An independent guess (odometry, forward kinematics) that ICP cannot refine to a healthy pose is fitted
+    with its rotation as a prior (:mod:`unpose_core.tracking.guided`) before global registration; None = not."""
+    guess_cone_deg: float = 10.0
+    """ICP from an independent guess that turns it more than this is not accepted (the guided fit is next):
+    on a box seen 50 deg round it slid 90 deg onto a geometrically equivalent face."""
     min_guided_inlier_ratio: float = 0.3
     """Health (a) of a guided fit: the guess vouches for the rotation, so a young model that explains only
     part of a new side still places it (LM-O references at their true pose: 0.31-0.62; the backend's
@@ -137,18 +134,15 @@ class Tracker:
                 and discrepancy <= self.cfg.max_discrepancy_fraction * max(self.model.diameter, 1e-3))
 
     def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *,
-              guess: FloatArray | None = None, other_guesses: Sequence[FloatArray] = ()) -> TrackResult:
+              guess: FloatArray | None = None) -> TrackResult:
         """Estimate the object's pose in ``frame`` given its instance ``mask``.
 
-        ``guess``: an independent ``T_camera_object`` (odometry, forward kinematics) to start from. Where it
-        agrees with the tracker's own prediction (continuous tracking with a good TF) it is refined by ICP,
-        as a prediction is (milliseconds); otherwise it is fitted with its rotation as a prior
-        (:mod:`unpose_core.tracking.guided`, tens of milliseconds); when that fit is not healthy, global
-        registration (the guess among its candidates). ``other_guesses``: more independent guesses of the
-        same view (the same odometry through another keyframe), fitted too; the best-scoring fit wins.
+        ``guess``: an independent ``T_camera_object`` (odometry, forward kinematics) to start from, refined
+        by ICP as a prediction is. When that is not healthy, the guess is fitted with its rotation as a
+        prior (:mod:`unpose_core.tracking.guided`) before falling back to global registration (the guess
+        among its candidates): a young model's registration lands far from a view's true pose.
         """
         t0 = time.perf_counter()
-        own = self.predict() if self.state == TrackingState.OK else None
         if guess is not None:
             self.reset(guess)
         self.frames += 1
@@ -164,42 +158,33 @@ class Tracker:
                                seconds=time.perf_counter() - t0, reason=str(err))
         self._last_points = obs.points
         pred = self.predict()  # the guess, when one is given
-        guided = self.cfg.guided if guess is not None and not self._agrees(own, guess) else None
-        if guided is not None:
-            fit = self._guided_fit(obs, [np.asarray(guess), *other_guesses], guided)
-            if fit is not None:
-                T, score, inliers, disc = fit
-                self._T_prev = None  # the guess, not the motion model, placed it
-                return self._accept(T, score, inliers, disc, registered=False, t0=t0)
-            log.debug("guided fit failed: re-registering")
-        elif pred is not None and self.state == TrackingState.OK:
+        if pred is not None and self.state == TrackingState.OK:
             T = pred
             for refiner in self.refiners:
                 T = refiner.refine(frame, np.asarray(mask, bool), obs, T)
             score, inliers, disc = self.health(obs, T)
-            if self._healthy(inliers, disc):
+            # A guess vouches for its rotation: ICP that slid far from it found another (symmetric) fit.
+            kept = guess is None or rotation_angle_deg(T[:3, :3], np.asarray(guess)[:3, :3]) <= self.cfg.guess_cone_deg
+            if kept and self._healthy(inliers, disc):
                 return self._accept(T, score, inliers, disc, registered=False, t0=t0)
             log.debug("track check failed (inliers %.2f, discrepancy %.1f mm): re-registering", inliers, disc * 1e3)
+        if guess is not None and self.cfg.guided is not None:
+            fit = self._guided_fit(obs, np.asarray(guess, np.float64), self.cfg.guided)
+            if fit is not None:
+                T, score, inliers, disc = fit
+                self._T_prev = None  # the guess, not the motion model, placed it
+                return self._accept(T, score, inliers, disc, registered=False, t0=t0)
+            log.debug("guided fit not healthy: re-registering")
         return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0)
 
-    def _agrees(self, own: FloatArray | None, guess: FloatArray) -> bool:
-        """True when the tracker's own prediction and an independent guess are the same pose, nearly."""
-        if own is None:
-            return False
-        return (float(np.linalg.norm(own[:3, 3] - guess[:3, 3])) <= self.cfg.guess_agreement_m
-                and rotation_angle_deg(own[:3, :3], guess[:3, :3]) <= self.cfg.guess_agreement_deg)
-
-    def _guided_fit(self, obs: ObjectObservation, guesses: Sequence[FloatArray],
+    def _guided_fit(self, obs: ObjectObservation, guess: FloatArray,
                     cfg: GuidedFitConfig) -> tuple[FloatArray, float, float, float] | None:
-        """(pose, score, inliers, discrepancy) of the best healthy fit near one of ``guesses``, or None."""
-        best = None
-        for g in guesses:
-            T = fit_near_guess(self.icp, obs.points, g, cfg)
-            score, inliers, disc = self.health(obs, T)
-            healthy = inliers >= self.cfg.min_guided_inlier_ratio and self._healthy(1.0, disc)
-            if healthy and (best is None or score > best[1]):
-                best = (T, score, inliers, disc)
-        return best
+        """(pose, score, inliers, discrepancy) of the fit near ``guess`` when healthy enough, else None."""
+        T = fit_near_guess(self.icp, obs.points, guess, cfg)
+        score, inliers, disc = self.health(obs, T)
+        if inliers >= self.cfg.min_guided_inlier_ratio and self._healthy(1.0, disc):
+            return T, score, inliers, disc
+        return None
 
     def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> TrackResult:
         """Global registration regardless of the state (first frame, or a forced relocalization)."""

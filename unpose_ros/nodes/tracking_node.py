@@ -319,7 +319,7 @@ class TrackingNode(UnposeNode):
             poses = self._keyframe_poses.get(stage.object_id)
             if poses is not None and FIRST_KEYFRAME_ID in poses.poses:
                 try:
-                    stage.anchor_world(self.tf.lookup(self.world_frame, camera_frame, poses.stamp_ns), poses.stamp_ns)
+                    stage.anchor_world(self.tf.lookup(self.world_frame, camera_frame, poses.stamp_ns))
                 except TransformError as err:
                     self.stats.inc(f"tf.first_view_{err.reason}")
 
