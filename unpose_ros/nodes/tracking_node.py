@@ -333,10 +333,8 @@ class TrackingNode(UnposeNode):
                                              covariance=None, confidence=0.0, model_version=0, num_keyframes=0,
                                              bbox=None)
             mask = frame.labels == object_id if frame.labels is not None else np.zeros(frame.depth.shape, bool)
-            T_wc_used = None
-            if self.tf_mode != "none":
-                self._anchor_world(track, T_wc, camera_frame)
-                T_wc_used = T_wc
+            T_wc_used = T_wc if self.tf_mode != "none" else None
+            self._anchor_world(track, T_wc_used, camera_frame)
             t0 = time.perf_counter()
             outcome = self._estimate(track, frame, mask, T_wc_used, capture=capture)
             self.stats.timing("track", time.perf_counter() - t0)
