@@ -45,6 +45,11 @@ def probe(ros_env: dict[str, str]) -> Probe:
     p.close()
 
 
+def _tracked_versions(arrays: list[ObjectArray]) -> set[int]:
+    return {o.model_version for a in arrays for o in a.objects
+            if o.object_id == OBJECT and o.tracking_state == ObjectState.TRACKING_OK}
+
+
 def _no_traceback(log: Path) -> None:
     text = log.read_text()
     assert "Traceback" not in text, text[-3000:]
@@ -92,6 +97,8 @@ def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: 
             probe.publish_frame(frame)
             probe.spin_until(lambda s=frame.stamp_ns: any(cv.stamp_to_ns(o.header.stamp) == s for o in objects), 30)
         probe.spin_until(lambda: bool(tf) and bool(pose), 15)  # /tf may arrive after the last ObjectArray
+        # Topics are not ordered against each other at the reader: give the latest version's symmetry time.
+        probe.spin_until(lambda: _tracked_versions(objects) <= {s.model_version for s in symmetries}, 15)
     finally:
         launch.send_signal(signal.SIGINT)
         rc = launch.wait(timeout=60)
@@ -107,7 +114,7 @@ def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: 
     assert tf and tf[-1].transforms[0].child_frame_id == f"unpose/object_{OBJECT}"
     assert (tmp_path / "m" / f"object_{OBJECT}" / "field.npz").is_file()
     # Each model version tracking took has its detected symmetry beside it.
-    assert {s.model_version for s in symmetries if s.object_id == OBJECT} >= {ok[-1].model_version}
+    assert {s.model_version for s in symmetries if s.object_id == OBJECT} >= _tracked_versions(objects)
     last = symmetries[-1]
     assert last.kind in ("none", "discrete", "continuous")
     assert len(last.transforms) == len(last.transforms_look_alike) and len(last.axes) == len(last.axis_points)

@@ -205,14 +205,15 @@ class TrackingNode(UnposeNode):
                     track = self.tracks[record.object_id] = ObjectTrack(stage, messages.bbox_of(stage.model.points))
                 else:
                     track.bbox = messages.bbox_of(stage.model.points)
+                # Under the lock: a version's symmetry goes out before any pose tracked against it.
+                self.symmetries.publish(record.object_id,
+                                        messages.symmetry_msg(record.object_id, record.version, stage.symmetry))
         except UnposeError as err:
             self.stats.inc("models.bad")
             self.get_logger().warning(f"object {record.object_id}: unusable model v{record.version}: {err}")
             return
         self.stats.inc("models.applied")
         self.stats.timing("model_update", time.perf_counter() - t0)
-        self.symmetries.publish(record.object_id,
-                                messages.symmetry_msg(record.object_id, record.version, stage.symmetry))
         self.get_logger().info(f"object {record.object_id}: tracking against model v{record.version} "
                                f"({len(stage.model.points)} points)")
 
