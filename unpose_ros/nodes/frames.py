@@ -138,7 +138,7 @@ class FrameInput:
             groups = self.sync.push(stream, stamp, msg)
             reset = self.sync.stats.time_resets > resets
             if self.sync.stats.total_dropped > before:
-                self.node.get_logger().warning(f"input sync: {self.sync.stats.summary()}", throttle_duration_sec=5.0)
+                self.node.warn_throttled("sync", f"input sync: {self.sync.stats.summary()}")
         if reset:
             self.node.get_logger().warning(f"input stamps went back in time (now {stamp} ns): synchronizer "
                                            "restarted (bag loop, sim-time reset or a new publisher)")
@@ -155,7 +155,7 @@ class FrameInput:
                 check_intrinsics(intrinsics_from_camera_info(msg))
             except ImageError as err:
                 self.node.stats.inc("frames.bad_camera_info")
-                self.node.get_logger().warning(f"camera_info at {stamp} ns: {err}", throttle_duration_sec=5.0)
+                self.node.warn_throttled("camera_info", f"camera_info at {stamp} ns: {err}")
             return True  # queued all the same: its frame is then rejected (and counted) as a bad frame
         size = image_size(msg)
         too_large = size[0] * size[1] > self.max_pixels if size is not None \
@@ -163,16 +163,16 @@ class FrameInput:
         if too_large:
             self.node.stats.inc("frames.too_large")
             shown = f"{size[0]}x{size[1]} px" if size else f"{len(msg.data)} bytes"
-            self.node.get_logger().warning(f"{stream} at {stamp} ns is {shown}, more than inputs.max_pixels = "
-                                           f"{self.max_pixels}; dropped", throttle_duration_sec=5.0)
+            self.node.warn_throttled("too_large", f"{stream} at {stamp} ns is {shown}, more than "
+                                                  f"inputs.max_pixels = {self.max_pixels}; dropped")
             return False
         return True
 
     def _warn_if_stream_missing(self) -> None:
         silent = [s for s, n in self.received.items() if n == 0]
         if silent and max(self.received.values()) >= 10:
-            self.node.get_logger().warning(f"no messages on {[self.topics[s] for s in silent]}; frames cannot "
-                                           "be synchronized", throttle_duration_sec=10.0)
+            self.node.warn_throttled("silent", f"no messages on {[self.topics[s] for s in silent]}; frames "
+                                               "cannot be synchronized", 10.0)
 
     def counters(self) -> dict[str, int]:
         """Received messages per stream and synchronizer drops, flat for ``~/stats``."""
@@ -244,7 +244,6 @@ def count_frame_problems(node: UnposeNode, frame: RgbdFrame) -> None:
     """Count (and log, throttled) frames that decode but cannot help: no depth at all, no labelled object."""
     if not (frame.depth > 0).any():
         node.stats.inc("frames.no_depth")
-        node.get_logger().warning(f"frame at {frame.stamp_ns} ns has no valid depth (all 0/NaN)",
-                                  throttle_duration_sec=5.0)
+        node.warn_throttled("no_depth", f"frame at {frame.stamp_ns} ns has no valid depth (all 0/NaN)")
     if frame.labels is None or not frame.labels.any():
         node.stats.inc("frames.empty_mask")

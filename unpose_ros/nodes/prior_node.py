@@ -117,7 +117,7 @@ class PriorNode(UnposeNode):
             frame = decode_frame(group)
         except (ImageError, ValueError) as err:
             self.stats.inc("frames.bad")
-            self.get_logger().warning(f"bad frame at {group.stamp_ns} ns: {err}", throttle_duration_sec=5.0)
+            self.warn_throttled("bad_frame", f"bad frame at {group.stamp_ns} ns: {err}")
             return
         self.stats.inc("frames.decoded")
         count_frame_problems(self, frame)
@@ -145,8 +145,8 @@ class PriorNode(UnposeNode):
         if init is None or not init.ok or init.real is None:
             self.stats.inc("objects.init_failed")
             self._next_try[object_id] = time.monotonic() + self.retry_s
-            self.get_logger().warning(f"object {object_id}: cannot initialize at {frame.stamp_ns} ns: {reason}",
-                                      throttle_duration_sec=5.0)
+            self.warn_throttled("init_failed",
+                                f"object {object_id}: cannot initialize at {frame.stamp_ns} ns: {reason}")
             self._status[object_id] = "failed"
             return
         views = [messages.keyframe_to_msg(kf, object_id=object_id, keyframe_id=k + 1, stamp_ns=frame.stamp_ns,

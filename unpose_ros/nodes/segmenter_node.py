@@ -71,7 +71,7 @@ class SegmenterNode(UnposeNode):
             intrinsics = intrinsics_from_camera_info(msg)
         except ImageError as err:
             self.stats.inc("frames.bad_camera_info")
-            self.get_logger().warning(f"camera_info: {err}", throttle_duration_sec=5.0)
+            self.warn_throttled("camera_info", f"camera_info: {err}")
             return
         with self._lock:
             self._intrinsics = intrinsics
@@ -83,7 +83,7 @@ class SegmenterNode(UnposeNode):
             intrinsics = self._intrinsics
         if intrinsics is None:
             self.stats.inc("frames.no_camera_info")
-            self.get_logger().warning("no camera_info yet; depth frames are skipped", throttle_duration_sec=5.0)
+            self.warn_throttled("no_camera_info", "no camera_info yet; depth frames are skipped")
             return
         if stamp + TIME_RESET_NS < self._last_stamp_ns:
             self.segmenter.reset()
@@ -94,7 +94,7 @@ class SegmenterNode(UnposeNode):
             result = self.segmenter.segment(depth, intrinsics)
         except (ImageError, SegmentationError, ValueError) as err:
             self.stats.inc("frames.bad")
-            self.get_logger().warning(f"bad depth frame at {stamp} ns: {err}", throttle_duration_sec=5.0)
+            self.warn_throttled("bad_depth", f"bad depth frame at {stamp} ns: {err}")
             return
         self.publish(self.labels_pub, cv.image_msg(result.labels, "mono16", stamp, msg.header.frame_id))
         self.stats.inc("frames.segmented")
