@@ -257,3 +257,47 @@ def test_identity_gate_counts_swaps_and_evicts_unseen_ids() -> None:
     report = gate.observe(2 * 10**9, _labels((1, *left)))
     assert report.evicted == (2,)  # unseen for 1.9 s
     assert not gate.is_modelled(2) and gate.is_modelled(1)
+
+
+def test_the_measured_share_is_reused_while_the_same_side_is_seen_and_recomputed_on_a_new_model(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from scipy.spatial.transform import Rotation  # noqa: PLC0415
+    from test_prior_embedded_shapes import INTR, box_mesh  # noqa: PLC0415
+
+    from unpose_core.gaussians.field import GaussianArrays  # noqa: PLC0415
+    from unpose_core.interfaces import RgbdFrame  # noqa: PLC0415
+    from unpose_core.pipeline.records import ModelRecord  # noqa: PLC0415
+    from unpose_core.pipeline.tracking_stage import TrackingStage  # noqa: PLC0415
+    from unpose_core.sim.render import render_rgbd  # noqa: PLC0415
+    from unpose_core.tracking import TrackingState  # noqa: PLC0415
+
+    mesh = box_mesh()
+    pts, cols = mesh.sample_surface(20_000, seed=0)
+    n = len(pts)
+    arrays = GaussianArrays(pts.astype(np.float32), np.full(n, 0.002, np.float32),
+                            (cols / 255.0).astype(np.float32), np.full(n, 0.9, np.float32))
+    stage = TrackingStage(SessionConfig(symmetry=None), 1)
+    stage.set_model(ModelRecord(1, 1, arrays, np.ones(n, np.float32)))
+    calls: list[int] = []
+    measure = stage.measured_share
+    monkeypatch.setattr(stage, "measured_share", lambda *a: calls.append(1) or measure(*a))
+
+    def share_at(tilt_deg: float) -> float:  # a turn about the camera's x axis: the camera sees another side
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("xyz", [-150.0 + tilt_deg, 0.0, 30.0], degrees=True).as_matrix()
+        T[:3, 3] = [0.0, 0.0, 0.55]
+        r = render_rgbd({1: mesh}, {1: T}, INTR)
+        assert stage.tracker is not None
+        stage.tracker.reset(T)
+        outcome = stage.track(RgbdFrame(round(tilt_deg * 1e9), "camera", r.color, r.depth, INTR), r.labels == 1)
+        assert outcome.result.state == TrackingState.OK
+        return outcome.measured_share
+
+    first = share_at(30.0)
+    assert 0.5 < first <= 1.0
+    assert share_at(31.0) == first and len(calls) == 1  # 1 deg on: the same side, the same share
+    share_at(36.0)
+    assert len(calls) == 2
+    stage.set_model(ModelRecord(1, 2, arrays, np.ones(n, np.float32)))
+    share_at(36.5)
+    assert len(calls) == 3  # a new model is measured again

@@ -122,6 +122,9 @@ class SessionConfig:
     """Trust (ICP weight) of model surface no real keyframe measured (the prior's guesses)."""
     measured_tolerance_m: float = 0.005
     """A Gaussian within this of a real keyframe's depth counts as measured."""
+    measured_share_reuse_deg: float = 2.0
+    """The policy's measured share is recomputed only once the view turned this far (or the model changed):
+    it depends on which side is seen, and costs a fifth of a tracked frame (0 = every frame)."""
     model_min_opacity: float = 0.5
     """Gaussians at least this opaque make the tracking model's points."""
     model_max_points: int = 6000

@@ -24,6 +24,7 @@ from unpose_core.gaussians.mapping import Keyframe
 from unpose_core.geometry.pointcloud import invert, pixels_to_points
 from unpose_core.pipeline import keyframe_policy
 from unpose_core.pipeline.masked_depth import robust_mask
+from unpose_core.pipeline.provisional import PROVISIONAL_VERSION, ProvisionalModel, carried_pose, view_model
 from unpose_core.pipeline.records import (
     FIRST_KEYFRAME_ID,
     KeyframeCandidate,
@@ -94,6 +95,10 @@ def prepared_tracking_model(record: ModelRecord, cfg: SessionConfig) -> tuple[Ob
     return model, gaussian_field
 
 
+PROVISIONAL_HISTORY = 900
+"""Poses kept while tracking a provisional model (30 s at 30 Hz: the prior's first view is among them)."""
+
+
 def model_symmetry(model: ObjectModel, cfg: SessionConfig) -> Symmetry:
     """The model's symmetries (detected once per model, kept with it); none when detection is off."""
     sym_cfg = cfg.symmetry
@@ -122,6 +127,12 @@ class TrackingStage:
         """Share of the last frame's valid masked pixels the robust mask removed."""
         self.symmetry = Symmetry()
         """The current model's symmetries (what ObjectState publishes)."""
+        self._share_cache: tuple[int, FloatArray, float] | None = None
+        """(model version, viewing direction, share) of the last measured share."""
+        self.provisional: ProvisionalModel | None = None
+        """Set while tracking the first view's surface (:mod:`unpose_core.pipeline.provisional`)."""
+        self._provisional_poses: dict[int, FloatArray] = {}
+        """Stamp -> tracked pose against the provisional model (carries the pose over to the real one)."""
         self._last_output: FloatArray | None = None
         self.branch_keeps = 0
         """Tracked poses moved back onto the last output's branch (a symmetric jump that was not published)."""
@@ -136,9 +147,12 @@ class TrackingStage:
         """The tracker's state (UNINITIALIZED before a model)."""
         return TrackingState.UNINITIALIZED if self.tracker is None else self.tracker.state
 
-    def set_model(self, record: ModelRecord, model: tuple[ObjectModel, GaussianField] | None = None) -> bool:
+    def set_model(self, record: ModelRecord, model: tuple[ObjectModel, GaussianField] | None = None, *,
+                  first_view: tuple[int, FloatArray] | None = None) -> bool:
         """Use a newer model version (``model`` = :func:`tracking_model` of it, when already built); pose kept.
 
+        After a provisional model, ``first_view`` (stamp, ``T_object_camera`` of the real model's first view)
+        carries the tracked pose into the real model's frame; without it the object is registered again.
         Returns False for a version not newer than the current one. Raises TrackingError for an unusable model.
         """
         if record.version <= self.version and self.tracker is not None:
@@ -148,8 +162,29 @@ class TrackingStage:
             self.tracker = self.cfg.tracker.setup(obj_model, gaussian_field)
         else:
             self.tracker.set_model(obj_model, gaussian_field)
+        if self.provisional is not None:
+            tracked = self.tracker.T_camera_object if self.tracker.state == TrackingState.OK else None
+            carried = (None if tracked is None or first_view is None
+                       else carried_pose(tracked, self.provisional, self._provisional_poses, first_view))
+            self.reset(carried)
+            self.provisional, self._provisional_poses = None, {}
         self.model, self.version, self._tree = obj_model, record.version, cKDTree(obj_model.points)
         self.symmetry = model_symmetry(obj_model, self.cfg)
+        return True
+
+    def start_provisional(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> bool:
+        """Track from this view's own surface until the first model arrives; False if too little is seen."""
+        if self.tracker is not None:
+            return False
+        provisional = view_model(frame, self.clean(frame, mask))
+        if provisional is None:
+            return False
+        self.tracker = self.cfg.tracker.setup(provisional.model, None)
+        self.tracker.reset(invert(provisional.T_object_camera))
+        self.model, self.version = provisional.model, PROVISIONAL_VERSION
+        self._tree = cKDTree(provisional.model.points)
+        self.provisional = provisional
+        self._provisional_poses = {frame.stamp_ns: invert(provisional.T_object_camera)}
         return True
 
     def set_keyframe_poses(self, poses: KeyframePosesRecord | Mapping[int, FloatArray]) -> None:
@@ -218,23 +253,56 @@ class TrackingStage:
     # --- frames ------------------------------------------------------------------------------------
     def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *, guess: FloatArray | None = None,
               T_world_camera: FloatArray | None = None, propose_keyframes: bool | None = None,
-              force_keyframe: bool = False) -> TrackOutcome:
+              force_keyframe: bool = False, defer_registration: bool = False) -> TrackOutcome:
         """Step 2 and 4 for one frame; ``guess`` is an independent ``T_camera_object`` (odometry / TF).
 
         ``T_world_camera`` (the camera's odometry / TF pose) gives the guess (:meth:`world_guess`) when none
-        is given.
+        is given. ``defer_registration``: a frame that needs a global registration returns at once in state
+        RELOCALIZING; :meth:`relocate` runs it (a node does, beside the frame stream).
         """
         tracker = self._require()
         if guess is None and T_world_camera is not None:
             guess = self.world_guess(np.asarray(T_world_camera, np.float64))
         mask = self.clean(frame, mask)
+        provisional = self.provisional is not None
         try:
-            result = tracker.track(frame, mask, guess=guess)
+            result = tracker.track(frame, mask, guess=guess, register=not (defer_registration or provisional))
         except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
             result = TrackResult(tracker.T_camera_object, TrackingState.LOST, 0.0, 0.0, float("inf"),
                                  reason=f"{type(err).__name__}: {err}")
+        if provisional:  # the first view's surface: tracked, never registered, nothing learnt from it
+            return TrackOutcome(self._provisional_result(frame.stamp_ns, result))
+        if result.state == TrackingState.RELOCALIZING:
+            return TrackOutcome(result)
         result = self._keep_branch(result, guessed=guess is not None)
         return self._outcome(frame, mask, result, guess, propose_keyframes, force_keyframe)
+
+    def _provisional_result(self, stamp_ns: int, result: TrackResult) -> TrackResult:
+        if result.state == TrackingState.OK and result.T_camera_object is not None:
+            self._provisional_poses[stamp_ns] = result.T_camera_object
+            while len(self._provisional_poses) > PROVISIONAL_HISTORY:
+                self._provisional_poses.pop(next(iter(self._provisional_poses)))
+            return result
+        self._require().state = TrackingState.LOST
+        return replace(result, state=TrackingState.LOST, reason=f"provisional model: {result.reason}")
+
+    def relocate(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> TrackOutcome:
+        """Step 3 for a frame :meth:`track` deferred: global registration, the last pose among the hypotheses.
+
+        Tracking goes on from the answer (OK), or the next frame is deferred again (LOST, with a request to
+        the backend, as :meth:`track` makes one).
+        """
+        tracker = self._require()
+        mask = self.clean(frame, mask)
+        last = tracker.T_camera_object
+        try:
+            result = tracker.register(frame, mask, guesses=() if last is None else (last,))
+        except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
+            tracker.state = TrackingState.LOST
+            result = TrackResult(last, TrackingState.LOST, 0.0, 0.0, float("inf"),
+                                 reason=f"{type(err).__name__}: {err}")
+        result = self._keep_branch(result)
+        return self._outcome(frame, mask, result, None, propose=False, force=False)
 
     def at_pose(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray, *,
                 force_keyframe: bool = False) -> TrackOutcome:
@@ -281,12 +349,14 @@ class TrackingStage:
         propose = self.cfg.auto_keyframes if propose is None else propose
         if not propose and not force:
             return TrackOutcome(result)
-        share = self.measured_share(frame, mask, result.T_camera_object)
-        decision = keyframe_policy.decide(self.cfg, result.score, result.T_camera_object,
-                                          self.real_keyframes.values(), share)
         interval_ns = round(self.cfg.keyframe_min_interval_s * 1e9)
         too_soon = (self._last_candidate_ns is not None and 0 <= frame.stamp_ns - self._last_candidate_ns < interval_ns)
-        if not force and (not decision.propose or too_soon):
+        if too_soon and not force:
+            return TrackOutcome(result)
+        share = self._cached_share(frame, mask, result.T_camera_object)
+        decision = keyframe_policy.decide(self.cfg, result.score, result.T_camera_object,
+                                          self.real_keyframes.values(), share)
+        if not force and not decision.propose:
             return TrackOutcome(result, measured_share=share)
         self._last_candidate_ns = frame.stamp_ns
         T_oc = invert(result.T_camera_object)
@@ -302,6 +372,18 @@ class TrackingStage:
         kf = Keyframe(frame.color, clean_depth(frame.depth), np.asarray(mask).astype(bool), frame.intrinsics,
                       invert(T))
         return RelocalizationRequest(self.object_id, frame.stamp_ns, kf)
+
+    def _cached_share(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray) -> float:
+        """:meth:`measured_share`, reused while the model and the seen side (viewing direction) stay the same."""
+        direction = keyframe_policy.viewing_direction(invert(T_camera_object))
+        cached = self._share_cache
+        reuse_cos = np.cos(np.radians(self.cfg.measured_share_reuse_deg))
+        if (cached is not None and self.cfg.measured_share_reuse_deg > 0 and cached[0] == self.version
+                and float(direction @ cached[1]) >= reuse_cos):
+            return cached[2]
+        share = self.measured_share(frame, mask, T_camera_object)
+        self._share_cache = (self.version, direction, share)
+        return share
 
     def measured_share(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray) -> float:
         """Share of the frame's observed surface on measured model points (the policy's cue (b))."""

@@ -27,6 +27,8 @@ from unpose_core.tracking.scoring import score_poses
 from unpose_core.tracking.types import ObjectModel, TrackingState, TrackResult
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     import numpy.typing as npt
 
     from unpose_core.gaussians.field import GaussianField
@@ -134,13 +136,16 @@ class Tracker:
                 and discrepancy <= self.cfg.max_discrepancy_fraction * max(self.model.diameter, 1e-3))
 
     def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *,
-              guess: FloatArray | None = None) -> TrackResult:
+              guess: FloatArray | None = None, register: bool = True) -> TrackResult:
         """Estimate the object's pose in ``frame`` given its instance ``mask``.
 
         ``guess``: an independent ``T_camera_object`` (odometry, forward kinematics) to start from, refined
         by ICP as a prediction is. When that is not healthy, the guess is fitted with its rotation as a
         prior (:mod:`unpose_core.tracking.guided`) before falling back to global registration (the guess
         among its candidates): a young model's registration lands far from a view's true pose.
+
+        ``register=False``: where global registration would come next, return at once in state RELOCALIZING
+        (the last pose kept) and leave it to :meth:`register` (a node runs it beside the frame stream).
         """
         t0 = time.perf_counter()
         if guess is not None:
@@ -175,6 +180,11 @@ class Tracker:
                 self._T_prev = None  # the guess, not the motion model, placed it
                 return self._accept(T, score, inliers, disc, registered=False, t0=t0)
             log.debug("guided fit not healthy: re-registering")
+        if not register:
+            self.state = TrackingState.RELOCALIZING
+            self._T_prev = None
+            return TrackResult(self.T_camera_object, TrackingState.RELOCALIZING, 0.0, 0.0, float("inf"),
+                               seconds=time.perf_counter() - t0, reason="registration deferred")
         return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0)
 
     def _guided_fit(self, obs: ObjectObservation, guess: FloatArray,
@@ -186,13 +196,17 @@ class Tracker:
             return T, score, inliers, disc
         return None
 
-    def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> TrackResult:
-        """Global registration regardless of the state (first frame, or a forced relocalization)."""
+    def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic],
+                 guesses: Sequence[FloatArray] = ()) -> TrackResult:
+        """Global registration regardless of the state (first frame, or a forced relocalization).
+
+        ``guesses`` join the hypotheses (a deferred registration passes the last tracked pose).
+        """
         t0 = time.perf_counter()
         obs = observe(frame, mask, min_pixels=self.cfg.min_pixels, max_points=self.cfg.max_observed_points,
                       seed=self.cfg.seed)
         self._last_points = obs.points
-        return self._register(obs, [], t0)
+        return self._register(obs, [np.asarray(g, np.float64) for g in guesses], t0)
 
     def _register(self, obs: ObjectObservation, guesses: list[FloatArray], t0: float) -> TrackResult:
         self.registrations += 1

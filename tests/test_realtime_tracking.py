@@ -1,0 +1,121 @@
+"""Tracking that never waits: registration deferred to a background step, a provisional first-view model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+from test_prior_embedded_shapes import INTR, box_mesh
+
+from unpose_core.gaussians.field import GaussianArrays
+from unpose_core.geometry.pointcloud import invert, rotation_angle_deg
+from unpose_core.interfaces import RgbdFrame
+from unpose_core.pipeline.config import SessionConfig
+from unpose_core.pipeline.records import ModelRecord
+from unpose_core.pipeline.tracking_stage import TrackingStage
+from unpose_core.sim.render import render_rgbd
+from unpose_core.tracking import TrackingState
+
+MESH = box_mesh()
+
+
+def pose(k: int) -> np.ndarray:
+    """The box turning 1 deg and moving 2 mm per frame in front of the camera, three sides in view.
+
+    (Seen mostly face-on, point-to-plane ICP against one view's surface slides along the face by the
+    prediction's error, 2-9 mm here: the provisional model has no other side to hold it.)
+    """
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [-140.0 + k, 25.0, 40.0 + 0.5 * k], degrees=True).as_matrix()
+    T[:3, 3] = [0.002 * k, -0.01, 0.55]
+    return T
+
+
+def frame(k: int) -> tuple[RgbdFrame, np.ndarray]:
+    r = render_rgbd({1: MESH}, {1: pose(k)}, INTR)
+    return RgbdFrame(k * 33_333_333, "camera", r.color, r.depth, INTR), r.labels == 1
+
+
+def mesh_record(version: int = 1) -> ModelRecord:
+    """The box as mapping would publish it (the real model's frame is the mesh's)."""
+    pts, cols = MESH.sample_surface(20_000, seed=0)
+    n = len(pts)
+    arrays = GaussianArrays(pts.astype(np.float32), np.full(n, 0.002, np.float32), (cols / 255.0).astype(np.float32),
+                            np.full(n, 0.9, np.float32))
+    return ModelRecord(1, version, arrays, np.ones(n, np.float32))
+
+
+def errors(T: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(translation mm, rotation deg)."""
+    return float(np.linalg.norm(T[:3, 3] - T_true[:3, 3]) * 1e3), rotation_angle_deg(T[:3, :3], T_true[:3, :3])
+
+
+def test_a_deferred_registration_answers_at_once_and_the_relocation_step_finds_the_pose() -> None:
+    stage = TrackingStage(SessionConfig(symmetry=None), 1)
+    stage.set_model(mesh_record())
+    assert stage.tracker is not None
+    f, mask = frame(0)
+    wrong = pose(0).copy()
+    wrong[:3, 3] += [0.1, 0.0, 0.0]
+    stage.tracker.reset(wrong)  # 10 cm off, farther than ICP reaches: a global registration is needed
+    deferred = stage.track(f, mask, defer_registration=True)
+    assert deferred.result.state == TrackingState.RELOCALIZING
+    assert deferred.result.reason == "registration deferred"
+    assert stage.tracker.registrations == 0 and deferred.candidate is None
+    relocated = stage.relocate(f, mask)
+    assert relocated.result.state == TrackingState.OK and stage.tracker.registrations == 1
+    assert relocated.result.T_camera_object is not None
+    t_mm, r_deg = errors(relocated.result.T_camera_object, pose(0))
+    assert t_mm < 5.0 and r_deg < 3.0
+    f1, mask1 = frame(1)
+    nxt = stage.track(f1, mask1, defer_registration=True).result  # tracking goes on from the answer
+    assert nxt.state == TrackingState.OK and not nxt.registered
+
+
+@pytest.mark.parametrize("prior_view", [2, 0], ids=["prior-view-tracked", "prior-view-is-the-first"])
+def test_a_provisional_model_tracks_from_the_first_view_and_hands_the_pose_to_the_real_model(prior_view: int) -> None:
+    stage = TrackingStage(SessionConfig(symmetry=None), 1)
+    f0, m0 = frame(0)
+    assert stage.start_provisional(f0, m0)
+    assert stage.provisional is not None and stage.version == 0
+    tracked = {}
+    for k in range(1, 9):
+        f, m = frame(k)
+        outcome = stage.track(f, m, force_keyframe=True)
+        assert outcome.result.state == TrackingState.OK, outcome.result.reason
+        assert outcome.candidate is None and outcome.request is None  # nothing is learnt from a provisional model
+        assert outcome.result.T_camera_object is not None
+        tracked[k] = outcome.result.T_camera_object
+    # Against the first view's surface the object frame is the provisional one: the motion must be the true one.
+    offsets = [invert(pose(k)) @ tracked[k] for k in tracked]
+    for X in offsets:
+        t_mm, r_deg = errors(X, offsets[0])
+        assert t_mm < 3.0 and r_deg < 2.0
+    # The real model's first view (the prior node's frame) fixes its frame: the pose is carried over.
+    first_view = (prior_view * 33_333_333, invert(pose(prior_view)))
+    assert stage.set_model(mesh_record(), first_view=first_view)
+    assert stage.provisional is None and stage.version == 1
+    assert stage.tracker is not None and stage.tracker.T_camera_object is not None
+    t_mm, r_deg = errors(stage.tracker.T_camera_object, pose(8))
+    assert t_mm < 5.0 and r_deg < 3.0
+    f9, m9 = frame(9)
+    result = stage.track(f9, m9).result
+    assert result.state == TrackingState.OK and not result.registered and result.T_camera_object is not None
+    t_mm, r_deg = errors(result.T_camera_object, pose(9))
+    assert t_mm < 3.0 and r_deg < 2.0
+
+
+def test_a_provisional_model_is_never_registered_and_without_a_first_view_the_real_model_registers() -> None:
+    stage = TrackingStage(SessionConfig(symmetry=None), 1)
+    f0, m0 = frame(0)
+    assert stage.start_provisional(f0, m0)
+    assert stage.tracker is not None
+    moved = stage.tracker.T_camera_object.copy()
+    moved[:3, 3] += [0.1, 0.0, 0.0]  # 10 cm away: farther than ICP reaches
+    stage.tracker.reset(moved)
+    lost = stage.track(*frame(1)).result
+    assert lost.state == TrackingState.LOST and stage.tracker.registrations == 0
+    assert stage.set_model(mesh_record(), first_view=None)
+    assert stage.tracker.T_camera_object is None  # no way to carry the pose: the next frame registers
+    result = stage.track(*frame(2)).result
+    assert result.state == TrackingState.OK and result.registered
