@@ -5,12 +5,17 @@ directory and any ROS arguments after ``--``. SIGINT and SIGTERM are forwarded t
 in its own process group, so a terminal's Ctrl-C reaches them once, through us); children still alive
 after ``--grace`` seconds are killed. With ``--respawn`` a node that dies is started again (as launch's
 ``respawn=True``); otherwise the first node to fail stops the graph.
+
+The nodes that build and refine models (prior, mapping, backend) run at a lower CPU priority
+(``--background-nice``, default 10): on a 2-core robot computer their seconds-long work otherwise
+takes the cores the tracking node needs every 33 ms. They still get every idle cycle.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -26,6 +31,8 @@ if TYPE_CHECKING:
     from types import FrameType
 
 DEFAULT_PARAMS = Path(__file__).resolve().parent / "params" / "unpose.yaml"
+BACKGROUND_NODES = frozenset({"prior", "mapping", "backend"})
+"""Nodes whose work can wait: model building and refinement, not the per-frame path."""
 DEFAULT_MODEL_DIR = Path(os.environ.get("XDG_DATA_HOME", Path.home() / ".local" / "share")) / "unpose" / "models"
 
 
@@ -51,6 +58,8 @@ class LaunchConfig:
     """Restart a node that exits unexpectedly."""
     log_dir: Path | None = None
     """Write each process's output to ``<log_dir>/<name>.log`` instead of this terminal."""
+    background_nice: int = 10
+    """Niceness of the :data:`BACKGROUND_NODES` processes (0 = same priority as tracking; composed: unused)."""
 
 
 @dataclass
@@ -95,7 +104,10 @@ class Launcher:
         base = [sys.executable, "-m", "unpose_ros.nodes.runner"]
         if cfg.composed:
             return {"composed": [*base, *cfg.nodes, *ros]}
-        return {name: [*base, name, *ros] for name in cfg.nodes}
+        # `nice` execs the node (same pid, signals unchanged), so every thread it starts inherits the priority.
+        nice = shutil.which("nice") if cfg.background_nice > 0 else None
+        return {name: [*([nice, "-n", str(cfg.background_nice)] if nice and name in BACKGROUND_NODES else []),
+                       *base, name, *ros] for name in cfg.nodes}
 
     def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
         log = None
@@ -183,6 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--respawn", action="store_true", help="restart nodes that die")
     p.add_argument("--grace", type=float, default=15.0, help="seconds to wait after SIGINT before SIGKILL")
     p.add_argument("--log-dir", type=Path, default=None, help="per-process log files instead of the terminal")
+    p.add_argument("--background-nice", type=int, default=10,
+                   help="niceness of prior, mapping and backend (0 = as tracking): tracking gets the cores first")
     return p
 
 
@@ -194,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(own)
     nodes = [*a.nodes, *(["segmenter"] if a.segmenter == "tabletop" and "segmenter" not in a.nodes else [])]
     cfg = LaunchConfig(tuple(nodes), a.composed, a.params, a.model_dir, a.namespace, tuple(ros_args), a.grace,
-                       a.respawn, a.log_dir)
+                       a.respawn, a.log_dir, a.background_nice)
     try:
         launcher = Launcher(cfg)
     except ValueError as err:

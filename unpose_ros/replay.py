@@ -99,6 +99,8 @@ class ReplayConfig:
     """Stop playing new frames after this long (0 = no limit); the rest count as ``skipped``."""
     storage: str = "mcap"
     ros_args: tuple[str, ...] = ()
+    background_nice: int = 10
+    """Niceness of the model-building nodes (``unpose launch --background-nice``)."""
 
 
 class Replay(Node):
@@ -293,6 +295,12 @@ def play(node: Replay, groups: list[tuple[int, int, list[Any]]], cfg: ReplayConf
     return counts
 
 
+def launch_ros_args(cfg: ReplayConfig) -> tuple[str, ...]:
+    """The graph's ROS arguments: in lockstep every frame waits for its answer, so no registration is deferred."""
+    lockstep = ("-p", "registration:=inline") if cfg.rate <= 0 else ()
+    return (*lockstep, *cfg.ros_args)  # the user's come last and win
+
+
 def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
     """Launch, play, record, score; returns the results (also written to ``<out>/results.json``)."""
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -300,7 +308,8 @@ def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
     if cfg.launch:
         launcher = Launcher(LaunchConfig(composed=cfg.composed, params_file=cfg.params_file,
                                          model_dir=str(cfg.out / "models"), namespace=cfg.namespace,
-                                         ros_args=cfg.ros_args, log_dir=cfg.out / "logs"))
+                                         ros_args=launch_ros_args(cfg), log_dir=cfg.out / "logs",
+                                         background_nice=cfg.background_nice))
         launcher.start()
     context = Context()
     rclpy.init(context=context)
@@ -379,11 +388,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--loops", type=int, default=1, help="play the frames this many times (restamped), for load tests")
     p.add_argument("--storage", choices=["mcap", "sqlite3"], default="mcap")
     p.add_argument("--json", action="store_true", help="print results.json instead of the tables")
+    p.add_argument("--background-nice", type=int, default=10,
+                   help="niceness of prior, mapping and backend (as unpose launch; 0 = as tracking)")
     a = p.parse_args(own)
     out = a.out or Path(tempfile.mkdtemp(prefix="unpose_replay_"))
     signal.signal(signal.SIGTERM, _interrupt)  # as Ctrl-C: the launched graph is stopped, not orphaned
     cfg = ReplayConfig(a.bag, out, a.rate, a.models, not a.no_launch, a.composed, a.params, max_frames=a.max_frames,
-                       loops=a.loops, storage=a.storage, ros_args=tuple(ros_args))
+                       loops=a.loops, storage=a.storage, ros_args=tuple(ros_args), background_nice=a.background_nice)
     try:
         results = run_replay(cfg)
     except (UnposeError, OSError) as err:
