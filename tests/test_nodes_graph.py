@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,12 +25,7 @@ from unpose_ros.nodes import messages
 from unpose_ros.nodes.model_store import ModelMeta, ModelStore
 
 sys.path.insert(0, str(ROOT / "tests" / "helpers"))
-from typing import TYPE_CHECKING
-
 from node_harness import LATCHED, Probe, sample_frames, start_node, stop
-
-if TYPE_CHECKING:
-    from pathlib import Path
 
 NODE_NAMES = {"prior": "unpose_prior", "mapping": "unpose_mapping", "tracking": "unpose_tracking",
               "backend": "unpose_backend"}
@@ -43,6 +39,16 @@ def probe(ros_env: dict[str, str]) -> Probe:
     p = Probe()
     yield p
     p.close()
+
+
+def _niceness_by_node(launch_log: str) -> dict[str, int]:
+    """Each child's niceness, from the launcher's "started a, b (pids 1, 2)" line and /proc."""
+    line = next(ln for ln in launch_log.splitlines() if "unpose launch: started" in ln)
+    names = line.split("started ", 1)[1].split(" (pids")[0].split(", ")
+    pids = line.split("(pids ", 1)[1].rstrip(")").split(", ")
+    # /proc/<pid>/stat: field 19 is the niceness (after the command in parentheses).
+    return {n: int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
+            for n, pid in zip(names, pids, strict=True)}
 
 
 def _tracked_versions(arrays: list[ObjectArray]) -> set[int]:
@@ -77,7 +83,10 @@ def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: 
     log = tmp_path / "launch.log"
     launch = subprocess.Popen([sys.executable, "-m", "unpose_ros.cli", "launch", "--model-dir", str(tmp_path / "m"),
                                "--", "-p", f"objects:=[{OBJECT}]", "-p", "stats_period_s:=0.5",
-                               "-p", "session.identity.stable_frames:=1", *RELIABLE_INPUTS],
+                               "-p", "session.identity.stable_frames:=1", *RELIABLE_INPUTS,
+                               # Frame by frame, each waiting for its answer (lockstep): the sample bag is
+                               # sparse (16 cm, 28 deg between frames), so every frame needs its registration.
+                               "-p", "registration:=inline"],
                               env=ros_env, stdout=log.open("w"), stderr=subprocess.STDOUT)
     objects = probe.watch("/unpose/objects", ObjectArray)
     fields = probe.watch("/unpose/gaussian_fields", GaussianFieldMsg, LATCHED)
@@ -93,6 +102,8 @@ def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: 
         probe.publish_frame(frames[0])
         assert probe.spin_until(lambda: any(f.object_id == OBJECT for f in fields), 90), "no model"
         assert probe.spin_until(lambda: str(OBJECT) in probe.stats.get("unpose_tracking", {}).get("objects", {}), 30)
+        # The model builders run at a lower CPU priority than tracking (--background-nice 10).
+        assert _niceness_by_node(log.read_text()) == {"prior": 10, "mapping": 10, "tracking": 0, "backend": 10}
         for frame in frames[1:]:
             probe.publish_frame(frame)
             probe.spin_until(lambda s=frame.stamp_ns: any(cv.stamp_to_ns(o.header.stamp) == s for o in objects), 30)
@@ -215,11 +226,49 @@ def test_bad_camera_input_is_counted_and_tracking_keeps_its_model(ros_env: dict[
     assert c["models.reloaded"] == 1 and c.get("models.load_errors", 0) == 0
     last = {o.object_id: o for a in objects if cv.stamp_to_ns(a.header.stamp) == good for o in a.objects}
     assert last[OBJECT].model_version == 3  # the model from disk, untouched by the bad input
-    assert {o.tracking_state for i, o in last.items() if i != OBJECT} == {ObjectState.TRACKING_INITIALIZING}
+    assert {o.model_version for i, o in last.items() if i != OBJECT} == {0}  # no model: their first views' surface
+    assert c["models.provisional"] == len(last) - 1
     assert rc == 0
     _no_traceback(log)
     text = log.read_text()
     assert "has no valid depth" in text and "bad frame" in text and "input sync" in text
+
+
+def test_a_frame_that_needs_a_registration_is_answered_at_once_and_tracking_resumes(
+        ros_env: dict[str, str], probe: Probe, tmp_path: Path) -> None:
+    """``registration: background`` (the default): the registration runs beside the stream, not in the frame."""
+    _saved_model(tmp_path / "m")  # reloaded without a pose: the first frame needs a global registration
+    log = tmp_path / "tracking.log"
+    proc = start_node(["tracking"], ros_env, log, ["-p", f"model_dir:={tmp_path / 'm'}", "-p", "stats_period_s:=0.3",
+                                              "-p", "provisional_tracking:=false", *RELIABLE_INPUTS])
+    objects = probe.watch("/unpose/objects", ObjectArray)
+    probe.watch_stats("unpose_tracking")
+    f = sample_frames(1)[0]
+
+    def state(s: int) -> int | None:
+        return next((o.tracking_state for a in objects if cv.stamp_to_ns(a.header.stamp) == s
+                     for o in a.objects if o.object_id == OBJECT), None)
+
+    seen = []
+    try:
+        assert probe.wait_for_readers(1, 60)
+        time.sleep(1.0)
+        for k in range(40):  # the same view again and again, as a camera that stands still
+            s = f.stamp_ns + k * 100_000_000
+            probe.publish_frame(f, s)
+            assert probe.spin_until(lambda s=s: state(s) is not None, 30)
+            seen.append(state(s))
+            if seen[-1] == ObjectState.TRACKING_OK:
+                break
+            time.sleep(0.2)
+    finally:
+        rc = stop(proc)
+    assert rc == 0
+    assert seen[0] == ObjectState.TRACKING_RELOCALIZING, seen
+    assert seen[-1] == ObjectState.TRACKING_OK, seen
+    c = probe.stats["unpose_tracking"]["counters"]
+    assert c["relocalization.background"] >= 1 and c["relocalization.background_ok"] >= 1, c
+    _no_traceback(log)
 
 
 def test_killed_mapping_node_recovers_its_model_from_disk(ros_env: dict[str, str], probe: Probe,

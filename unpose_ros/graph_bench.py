@@ -77,6 +77,8 @@ def graph_parameters(cfg: UnposeMethodConfig, *, tf_mode: str) -> dict[str, Any]
     return {"session": session, "stats_period_s": 0.3, "inputs": {"reliable": True}, "min_mask_px": 100,
             "world_frame": WORLD if tf_mode != "none" else "", "tf_camera_poses": tf_mode,
             "relocalization_period_s": 0.0, "relocalization_wait_s": 20.0, "estimation": "tracking",
+            "registration": "inline",  # every frame's answer is scored: none may be deferred
+            "provisional_tracking": False,  # the protocol's poses are against the system's models only
             "candidate_buffer": 64, "history_depth": 64}
 
 

@@ -20,11 +20,11 @@ with ``exact`` it is taken as the object's pose (a calibrated arm) and keyframes
 
 from __future__ import annotations
 
-import math
 import sys
 import threading
 import time
-from dataclasses import dataclass, replace
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -44,17 +44,17 @@ from unpose_core.errors import UnposeError
 from unpose_core.geometry.errors import TransformError
 from unpose_core.geometry.tf_buffer import TransformBufferConfig
 from unpose_core.io.errors import ImageError
-from unpose_core.pipeline import SessionConfig, TrackingStage
+from unpose_core.pipeline import SessionConfig
 from unpose_core.pipeline.identity import GateReport, IdentityGate
-from unpose_core.pipeline.records import FIRST_KEYFRAME_ID, ModelRecord, TrackOutcome
-from unpose_core.pipeline.tracking_stage import prepared_tracking_model
-from unpose_core.tracking import TrackingState, TrackResult, icp_kernels
+from unpose_core.pipeline.records import ModelRecord, TrackOutcome
+from unpose_core.tracking import TrackingState, icp_kernels
 from unpose_ros import conversions as cv
 from unpose_ros.nodes import messages
 from unpose_ros.nodes.base import KeyedLatch, UnposeNode, latched_qos, reliable_qos
 from unpose_ros.nodes.detections import detections_from_states
 from unpose_ros.nodes.frames import FrameInput, count_frame_problems, decode_frame
 from unpose_ros.nodes.model_store import ModelStore
+from unpose_ros.nodes.object_tracks import ObjectTrack, ObjectTracks, pose_covariance
 from unpose_ros.tf_listener import TfListener
 
 if TYPE_CHECKING:
@@ -63,22 +63,7 @@ if TYPE_CHECKING:
     from unpose_core.interfaces import FloatArray, RgbdFrame
     from unpose_core.io.sync import SyncGroup
     from unpose_core.pipeline.records import RelocalizationAnswer
-
-
-@dataclass
-class ObjectTrack:
-    """One object's stage and what the node keeps beside it."""
-
-    stage: TrackingStage
-    bbox: tuple[FloatArray, FloatArray]
-    last_request_ns: int = -(1 << 62)
-
-
-def pose_covariance(result: TrackResult) -> FloatArray:
-    """The tracker's 6x6 covariance (x y z rx ry rz); a frame without one gets 1 m^2 and pi^2 rad^2."""
-    if result.covariance is not None and result.state == TrackingState.OK:
-        return result.covariance
-    return np.diag([1.0] * 3 + [math.pi ** 2] * 3)
+    from unpose_core.tracking.symmetry import Symmetry
 
 
 class TrackingNode(UnposeNode):
@@ -108,16 +93,17 @@ class TrackingNode(UnposeNode):
                                        "wait this long for the backend's answer before publishing a lost frame "
                                        "(0 = apply it to a later frame; lockstep replays set it)")
         self.publish_tf = self.param("publish_tf", True, "broadcast camera -> object frames on /tf")
-        self.tracks: dict[int, ObjectTrack] = {}
+        self.provisional_tracking = self.param(
+            "provisional_tracking", True, "track a new object's first-view surface (model_version 0) until its "
+                                          "first model comes; its object frame changes then")
+        self.tracks = ObjectTracks(self.config, self._publish_symmetry)
         self._records: dict[int, ModelRecord] = {}
         """The latest model of every object, also of those evicted (rebuilt when they come back)."""
         self._evicted: set[int] = set()
         self.gate = IdentityGate(replace(self.config.identity, stable_frames=1))
-        self._track_lock = threading.Lock()
-        """Held while a stage runs or its model is swapped (frame worker vs. model callback)."""
+        self._create_executors()
         self._lock = threading.Condition()
         self._answers: dict[tuple[int, int], RelocalizationAnswer] = {}
-        self._keyframe_poses: dict[int, Any] = {}
         self._capture: set[int] = set()
         model_dir = self.param("model_dir", "", "reload models saved by mapping_node from here at start")
         depth = self.param("history_depth", 32, "transient-local history of the model topics")
@@ -139,6 +125,21 @@ class TrackingNode(UnposeNode):
         self.worker = self.make_worker("tracking", self._handle, capacity=1)
         self.inputs = FrameInput(self, lambda g: self.worker.submit((g, time.perf_counter())),
                                  on_time_reset=self._on_time_reset)
+
+    def _create_executors(self) -> None:
+        """Threads for the objects of a frame, and the one that runs deferred registrations."""
+        threads = self.param("tracking_threads", 2, "objects tracked in parallel per frame (the ICP kernels "
+                                                    "release the GIL); 1 = one after the other")
+        self._pool = ThreadPoolExecutor(max(1, threads), thread_name_prefix="unpose_track") if threads > 1 else None
+        registration = self.param("registration", "background",
+                                  "background | inline: a frame that needs a global registration (0.2-0.3 s) "
+                                  "answers RELOCALIZING at once while it runs beside the stream, or waits for it "
+                                  "(lockstep replays and the benchmark, where every frame must get its answer)")
+        if registration not in ("background", "inline"):
+            msg = f"registration must be background or inline, not {registration!r}"
+            raise ValueError(msg)
+        self._relocator = (ThreadPoolExecutor(1, thread_name_prefix="unpose_register")
+                           if registration == "background" else None)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """``estimation`` may change while running (a benchmark switches to per-frame for its test frames)."""
@@ -185,45 +186,25 @@ class TrackingNode(UnposeNode):
         self._records[record.object_id] = record
         with self._lock:
             self.gate.mark_modelled(record.object_id)
-        track = self.tracks.get(record.object_id)
-        stage = track.stage if track is not None else TrackingStage(self.config, record.object_id)
         try:
-            if record.version <= stage.version and stage.ready:
-                return
-            # Built outside the lock (points, closest-point tables): frames keep being tracked meanwhile.
-            built = prepared_tracking_model(record, self.config)
-            with self._track_lock:
-                if not stage.set_model(record, built):
-                    return
-                if track is None:
-                    poses = self._keyframe_poses.get(record.object_id)
-                    if poses is not None:
-                        stage.set_keyframe_poses(poses)
-                    first = None if poses is None else poses.poses.get(FIRST_KEYFRAME_ID)
-                    if first is not None:  # start from the first view's pose; re-registers if it moved
-                        stage.reset(np.linalg.inv(first))
-                    track = self.tracks[record.object_id] = ObjectTrack(stage, messages.bbox_of(stage.model.points))
-                else:
-                    track.bbox = messages.bbox_of(stage.model.points)
-                # Under the lock: a version's symmetry goes out before any pose tracked against it.
-                self.symmetries.publish(record.object_id,
-                                        messages.symmetry_msg(record.object_id, record.version, stage.symmetry))
+            points = self.tracks.swap_model(record)
         except UnposeError as err:
             self.stats.inc("models.bad")
             self.get_logger().warning(f"object {record.object_id}: unusable model v{record.version}: {err}")
             return
+        if points is None:
+            return
         self.stats.inc("models.applied")
         self.stats.timing("model_update", time.perf_counter() - t0)
         self.get_logger().info(f"object {record.object_id}: tracking against model v{record.version} "
-                               f"({len(stage.model.points)} points)")
+                               f"({points} points)")
+
+    def _publish_symmetry(self, object_id: int, version: int, symmetry: Symmetry) -> None:
+        """Called before any pose is tracked against this version: its symmetry goes out first."""
+        self.symmetries.publish(object_id, messages.symmetry_msg(object_id, version, symmetry))
 
     def _on_poses(self, msg: KeyframePoses) -> None:
-        record = messages.poses_record_from_msg(msg)
-        with self._track_lock:
-            self._keyframe_poses[record.object_id] = record
-            track = self.tracks.get(record.object_id)
-            if track is not None:
-                track.stage.set_keyframe_poses(record)
+        self.tracks.set_keyframe_poses(messages.poses_record_from_msg(msg))
 
     def _on_relocalization(self, msg: ObjectArray) -> None:
         with self._lock:
@@ -240,9 +221,7 @@ class TrackingNode(UnposeNode):
         self.stats.inc("keyframes.capture_requests")
 
     def _on_time_reset(self) -> None:
-        with self._track_lock:
-            for track in self.tracks.values():
-                track.stage.reset(track.stage.tracker.T_camera_object if track.stage.tracker else None)
+        self.tracks.reset_motion()
         self.stats.inc("tracking.time_resets")
 
     # --- frames -----------------------------------------------------------------------------------
@@ -253,7 +232,7 @@ class TrackingNode(UnposeNode):
             return self.tf.lookup(self.world_frame, camera_frame, frame.stamp_ns)
         except TransformError as err:
             self.stats.inc(f"tf.{err.reason}")
-            self.get_logger().warning(f"no camera pose at {frame.stamp_ns} ns: {err}", throttle_duration_sec=5.0)
+            self.warn_throttled("tf", f"no camera pose at {frame.stamp_ns} ns: {err}")
             return None
 
     def _handle(self, items: list[tuple[SyncGroup[Any], float]]) -> None:
@@ -262,28 +241,29 @@ class TrackingNode(UnposeNode):
             frame = decode_frame(group)
         except (ImageError, ValueError) as err:
             self.stats.inc("frames.bad")
-            self.get_logger().warning(f"bad frame at {group.stamp_ns} ns: {err}", throttle_duration_sec=5.0)
+            self.warn_throttled("bad_frame", f"bad frame at {group.stamp_ns} ns: {err}")
             return
         count_frame_problems(self, frame)
         camera_frame = self.camera_frame or frame.frame_id
         report = self._identity(frame)
-        with self._track_lock:
-            known = set(self.tracks)
+        known = self.tracks.ids()
         ids = sorted((set(frame.object_ids()) | known) - {0})
         ids = [i for i in ids if not self.objects_wanted or i in self.objects_wanted]
         T_wc = self._camera_pose(frame, camera_frame)
         with self._lock:
             capture = frame.stamp_ns in self._capture
             self._capture.discard(frame.stamp_ns)
-        states, transforms = [], []
-        for object_id in ids:
-            with self._lock:
-                swapped = report is not None and self.gate.swapped(object_id)
-            state = self._track(object_id, frame, camera_frame, T_wc, capture=capture, swapped=swapped)
-            states.append(state)
-            if state.tracking_state == ObjectState.TRACKING_OK and self.publish_tf:
-                transforms.append(cv.transform_stamped_from_matrix(
-                    cv.matrix_from_pose(state.pose.pose), frame.stamp_ns, camera_frame, state.object_frame_id))
+        with self._lock:
+            swapped = {i: report is not None and self.gate.swapped(i) for i in ids}
+
+        def track(object_id: int) -> ObjectState:
+            return self._track(object_id, frame, camera_frame, T_wc, capture=capture, swapped=swapped[object_id])
+
+        parallel = self._pool is not None and len(ids) > 1
+        states = list(self._pool.map(track, ids)) if parallel and self._pool else [track(i) for i in ids]
+        transforms = [cv.transform_stamped_from_matrix(cv.matrix_from_pose(s.pose.pose), frame.stamp_ns, camera_frame,
+                                                       s.object_frame_id)
+                      for s in states if s.tracking_state == ObjectState.TRACKING_OK and self.publish_tf]
         self.publish(self.objects_pub, ObjectArray(header=cv.header(frame.stamp_ns, camera_frame), objects=states))
         if transforms:
             self.publish(self.tf_pub, TFMessage(transforms=transforms))
@@ -299,10 +279,9 @@ class TrackingNode(UnposeNode):
         with self._lock:
             report = self.gate.observe(frame.stamp_ns, frame.labels)
         for object_id in report.evicted:
-            with self._track_lock:
-                if self.tracks.pop(object_id, None) is not None:
-                    self.stats.inc("objects.evicted")
-                    self._evicted.add(object_id)
+            if self.tracks.pop(object_id):
+                self.stats.inc("objects.evicted")
+                self._evicted.add(object_id)
         # Only evicted objects come back this way (a model still being set up is not "returned").
         for object_id in set(frame.object_ids()) & self._evicted:
             self._evicted.discard(object_id)
@@ -317,22 +296,28 @@ class TrackingNode(UnposeNode):
         """Anchor the object in the world once, by the camera's TF pose at the first view."""
         stage = track.stage
         if stage.T_world_object is None and T_wc is not None and self.tf is not None:
-            poses = self._keyframe_poses.get(stage.object_id)
-            if poses is not None and FIRST_KEYFRAME_ID in poses.poses:
+            stamp_ns = self.tracks.first_view_stamp(stage.object_id)
+            if stamp_ns is not None:
                 try:
-                    stage.anchor_world(self.tf.lookup(self.world_frame, camera_frame, poses.stamp_ns))
+                    stage.anchor_world(self.tf.lookup(self.world_frame, camera_frame, stamp_ns))
                 except TransformError as err:
                     self.stats.inc(f"tf.first_view_{err.reason}")
 
     def _track(self, object_id: int, frame: RgbdFrame, camera_frame: str, T_wc: FloatArray | None, *,
                capture: bool, swapped: bool = False) -> ObjectState:
-        with self._track_lock:
-            track = self.tracks.get(object_id)
-            if track is None:
-                return messages.object_state(object_id, stamp_ns=frame.stamp_ns, camera_frame=camera_frame,
-                                             state=ObjectState.TRACKING_INITIALIZING, T_camera_object=None,
-                                             covariance=None, confidence=0.0, model_version=0, num_keyframes=0,
-                                             bbox=None)
+        track = self.tracks.get(object_id)
+        if track is None and self.provisional_tracking and not self.per_frame:
+            track = self.tracks.start_provisional(object_id, frame)
+            if track is not None:
+                self.stats.inc("models.provisional")
+        if track is None or track.busy_relocating:
+            self.stats.inc("track.state.relocalizing_in_background" if track else "track.state.no_model")
+            return messages.object_state(
+                object_id, stamp_ns=frame.stamp_ns, camera_frame=camera_frame,
+                state=ObjectState.TRACKING_INITIALIZING if track is None else ObjectState.TRACKING_RELOCALIZING,
+                T_camera_object=None, covariance=None, confidence=0.0,
+                model_version=0 if track is None else track.stage.version, num_keyframes=0, bbox=None)
+        with track.lock:
             mask = frame.labels == object_id if frame.labels is not None else np.zeros(frame.depth.shape, bool)
             T_wc_used = T_wc if self.tf_mode != "none" else None
             self._anchor_world(track, T_wc_used, camera_frame)
@@ -347,7 +332,7 @@ class TrackingNode(UnposeNode):
             self.publish(self.candidates_pub, messages.candidate_to_msg(outcome.candidate, camera_frame))
             self.stats.inc("keyframes.candidates")
         T = result.T_camera_object
-        num_keyframes = len(getattr(self._keyframe_poses.get(object_id), "poses", {}))
+        num_keyframes = self.tracks.num_keyframes(object_id)
         state = messages.object_state(
             object_id, stamp_ns=frame.stamp_ns, camera_frame=camera_frame, state=int(result.state), T_camera_object=T,
             covariance=pose_covariance(result), confidence=result.score, model_version=track.stage.version,
@@ -368,7 +353,35 @@ class TrackingNode(UnposeNode):
         guess = None if T_wc is None or self.tf_mode != "exact" else stage.world_guess(T_wc)
         if guess is not None:
             return stage.at_pose(frame, mask, guess, force_keyframe=capture)
-        outcome = stage.track(frame, mask, T_world_camera=T_wc, force_keyframe=capture)
+        outcome = stage.track(frame, mask, T_world_camera=T_wc, force_keyframe=capture,
+                              defer_registration=self._relocator is not None)
+        if outcome.result.state == TrackingState.RELOCALIZING and self._relocator is not None:
+            track.relocating = self._relocator.submit(self._relocate, track, frame, mask)
+            self.stats.inc("relocalization.background")
+            return outcome
+        return self._with_backend(track, frame, mask, outcome)
+
+    def _relocate(self, track: ObjectTrack, frame: RgbdFrame, mask: np.ndarray) -> None:
+        """The deferred registration (registration thread); the next frame tracks from its answer."""
+        t0 = time.perf_counter()
+        try:
+            with track.lock:
+                outcome = track.stage.relocate(frame, mask)
+        except UnposeError as err:  # a model swapped to an unusable one meanwhile: the next frame retries
+            self.stats.inc("relocalization.errors")
+            self.warn_throttled("relocate", f"object {track.stage.object_id}: registration failed: {err}")
+            return
+        self.stats.timing("registration", time.perf_counter() - t0)
+        self.stats.inc(f"relocalization.background_{outcome.result.state.name.lower()}")
+        if outcome.request is not None and frame.stamp_ns - track.last_request_ns >= self.request_interval_ns:
+            track.last_request_ns = frame.stamp_ns
+            self.publish(self.requests_pub, messages.request_to_msg(outcome.request, frame.frame_id))
+            self.stats.inc("relocalization.requests")
+
+    def _with_backend(self, track: ObjectTrack, frame: RgbdFrame, mask: np.ndarray,
+                      outcome: TrackOutcome) -> TrackOutcome:
+        """A lost frame asks the backend (rate-limited); its answer is applied when it comes in time."""
+        stage = track.stage
         if outcome.request is None or frame.stamp_ns - track.last_request_ns < self.request_interval_ns:
             return TrackOutcome(outcome.result) if outcome.request is not None else outcome
         track.last_request_ns = frame.stamp_ns
@@ -389,11 +402,18 @@ class TrackingNode(UnposeNode):
                                                               reliable_qos(10))
         return self.pose_pubs[object_id]
 
+    def destroy_node(self) -> None:
+        """Stop the frame worker (base class), then the threads that tracked its objects."""
+        super().destroy_node()
+        for pool in (self._pool, self._relocator):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+
     def snapshot(self) -> dict[str, Any]:
         """Stats plus each object's tracking state and model version."""
         snap = super().snapshot()
         snap["objects"] = {str(i): {"state": t.stage.state.name, "model_version": t.stage.version}
-                           for i, t in list(self.tracks.items())}
+                           for i, t in self.tracks.items()}
         return snap
 
 

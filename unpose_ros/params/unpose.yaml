@@ -70,6 +70,9 @@
     tf_camera_poses: none        # none | guess | exact: camera pose from /tf (world_frame -> camera) as the tracker's start, or as the pose
     relocalization_wait_s: 0.0   # wait for the backend's answer before publishing a lost frame (lockstep replays)
     relocalization_period_s: 1.0
+    registration: background     # background | inline: a frame needing a global registration answers RELOCALIZING while it runs
+    tracking_threads: 2          # objects of a frame tracked in parallel (1 = one after the other)
+    provisional_tracking: true   # track a new object's first-view surface (model_version 0) until its first model comes
     # segmenter_node (`unpose launch --segmenter tabletop`; unpose_core/segmentation/config.py has every field)
     segmenter:
       output: /camera/camera/instance_labels   # mono16 labels, stamp and frame_id of the depth image
