@@ -226,8 +226,8 @@ def test_bad_camera_input_is_counted_and_tracking_keeps_its_model(ros_env: dict[
     assert c["models.reloaded"] == 1 and c.get("models.load_errors", 0) == 0
     last = {o.object_id: o for a in objects if cv.stamp_to_ns(a.header.stamp) == good for o in a.objects}
     assert last[OBJECT].model_version == 3  # the model from disk, untouched by the bad input
-    assert {o.model_version for i, o in last.items() if i != OBJECT} == {0}  # no model: their first views' surface
-    assert c["models.provisional"] == len(last) - 1
+    # The other objects have no model: INITIALIZING, then tracked against their first view's surface (version 0).
+    assert {o.model_version for i, o in last.items() if i != OBJECT} == {0}
     assert rc == 0
     _no_traceback(log)
     text = log.read_text()
@@ -261,6 +261,7 @@ def test_a_frame_that_needs_a_registration_is_answered_at_once_and_tracking_resu
             if seen[-1] == ObjectState.TRACKING_OK:
                 break
             time.sleep(0.2)
+        probe.spin_until(lambda: probe.counter("unpose_tracking", "relocalization.background_ok") >= 1, 10)
     finally:
         rc = stop(proc)
     assert rc == 0

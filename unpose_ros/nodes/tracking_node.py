@@ -23,7 +23,6 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -55,6 +54,7 @@ from unpose_ros.nodes.detections import detections_from_states
 from unpose_ros.nodes.frames import FrameInput, count_frame_problems, decode_frame
 from unpose_ros.nodes.model_store import ModelStore
 from unpose_ros.nodes.object_tracks import ObjectTrack, ObjectTracks, pose_covariance
+from unpose_ros.nodes.track_threads import TrackThreads
 from unpose_ros.tf_listener import TfListener
 
 if TYPE_CHECKING:
@@ -62,7 +62,7 @@ if TYPE_CHECKING:
 
     from unpose_core.interfaces import FloatArray, RgbdFrame
     from unpose_core.io.sync import SyncGroup
-    from unpose_core.pipeline.records import RelocalizationAnswer
+    from unpose_core.pipeline.records import RelocalizationAnswer, RelocalizationRequest
     from unpose_core.tracking.symmetry import Symmetry
 
 
@@ -130,7 +130,6 @@ class TrackingNode(UnposeNode):
         """Threads for the objects of a frame, and the one that runs deferred registrations."""
         threads = self.param("tracking_threads", 2, "objects tracked in parallel per frame (the ICP kernels "
                                                     "release the GIL); 1 = one after the other")
-        self._pool = ThreadPoolExecutor(max(1, threads), thread_name_prefix="unpose_track") if threads > 1 else None
         registration = self.param("registration", "background",
                                   "background | inline: a frame that needs a global registration (0.2-0.3 s) "
                                   "answers RELOCALIZING at once while it runs beside the stream, or waits for it "
@@ -138,8 +137,7 @@ class TrackingNode(UnposeNode):
         if registration not in ("background", "inline"):
             msg = f"registration must be background or inline, not {registration!r}"
             raise ValueError(msg)
-        self._relocator = (ThreadPoolExecutor(1, thread_name_prefix="unpose_register")
-                           if registration == "background" else None)
+        self.threads = TrackThreads(self, self.tracks, threads=max(1, threads), background=registration == "background")
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """``estimation`` may change while running (a benchmark switches to per-frame for its test frames)."""
@@ -259,8 +257,7 @@ class TrackingNode(UnposeNode):
         def track(object_id: int) -> ObjectState:
             return self._track(object_id, frame, camera_frame, T_wc, capture=capture, swapped=swapped[object_id])
 
-        parallel = self._pool is not None and len(ids) > 1
-        states = list(self._pool.map(track, ids)) if parallel and self._pool else [track(i) for i in ids]
+        states = self.threads.map(track, ids)
         transforms = [cv.transform_stamped_from_matrix(cv.matrix_from_pose(s.pose.pose), frame.stamp_ns, camera_frame,
                                                        s.object_frame_id)
                       for s in states if s.tracking_state == ObjectState.TRACKING_OK and self.publish_tf]
@@ -307,9 +304,7 @@ class TrackingNode(UnposeNode):
                capture: bool, swapped: bool = False) -> ObjectState:
         track = self.tracks.get(object_id)
         if track is None and self.provisional_tracking and not self.per_frame:
-            track = self.tracks.start_provisional(object_id, frame)
-            if track is not None:
-                self.stats.inc("models.provisional")
+            track = self.threads.provisional(object_id, frame)
         if track is None or track.busy_relocating:
             self.stats.inc("track.state.relocalizing_in_background" if track else "track.state.no_model")
             return messages.object_state(
@@ -354,39 +349,13 @@ class TrackingNode(UnposeNode):
         if guess is not None:
             return stage.at_pose(frame, mask, guess, force_keyframe=capture)
         outcome = stage.track(frame, mask, T_world_camera=T_wc, force_keyframe=capture,
-                              defer_registration=self._relocator is not None)
-        if outcome.result.state == TrackingState.RELOCALIZING and self._relocator is not None:
-            track.relocating = self._relocator.submit(self._relocate, track, frame, mask)
+                              defer_registration=self.threads.defer_registrations)
+        if outcome.result.state == TrackingState.RELOCALIZING and self.threads.defer_registrations:
+            self.threads.relocate(track, frame, mask, self._relocated)
             self.stats.inc("relocalization.background")
             return outcome
-        return self._with_backend(track, frame, mask, outcome)
-
-    def _relocate(self, track: ObjectTrack, frame: RgbdFrame, mask: np.ndarray) -> None:
-        """The deferred registration (registration thread); the next frame tracks from its answer."""
-        t0 = time.perf_counter()
-        try:
-            with track.lock:
-                outcome = track.stage.relocate(frame, mask)
-        except UnposeError as err:  # a model swapped to an unusable one meanwhile: the next frame retries
-            self.stats.inc("relocalization.errors")
-            self.warn_throttled("relocate", f"object {track.stage.object_id}: registration failed: {err}")
-            return
-        self.stats.timing("registration", time.perf_counter() - t0)
-        self.stats.inc(f"relocalization.background_{outcome.result.state.name.lower()}")
-        if outcome.request is not None and frame.stamp_ns - track.last_request_ns >= self.request_interval_ns:
-            track.last_request_ns = frame.stamp_ns
-            self.publish(self.requests_pub, messages.request_to_msg(outcome.request, frame.frame_id))
-            self.stats.inc("relocalization.requests")
-
-    def _with_backend(self, track: ObjectTrack, frame: RgbdFrame, mask: np.ndarray,
-                      outcome: TrackOutcome) -> TrackOutcome:
-        """A lost frame asks the backend (rate-limited); its answer is applied when it comes in time."""
-        stage = track.stage
-        if outcome.request is None or frame.stamp_ns - track.last_request_ns < self.request_interval_ns:
+        if not self._request(track, frame, outcome.request):
             return TrackOutcome(outcome.result) if outcome.request is not None else outcome
-        track.last_request_ns = frame.stamp_ns
-        self.publish(self.requests_pub, messages.request_to_msg(outcome.request, frame.frame_id))
-        self.stats.inc("relocalization.requests")
         key = (stage.object_id, frame.stamp_ns)
         with self._lock:
             self._lock.wait_for(lambda: key in self._answers, timeout=self.reloc_wait_s)
@@ -395,6 +364,20 @@ class TrackingNode(UnposeNode):
             return outcome
         self.stats.inc("relocalization.applied")
         return stage.apply_relocalization(answer, frame, mask, outcome.result)
+
+    def _relocated(self, track: ObjectTrack, frame: RgbdFrame, outcome: TrackOutcome) -> None:
+        """A background registration's answer (the next frame tracks from it); a lost one asks the backend."""
+        self.stats.inc(f"relocalization.background_{outcome.result.state.name.lower()}")
+        self._request(track, frame, outcome.request)
+
+    def _request(self, track: ObjectTrack, frame: RgbdFrame, request: RelocalizationRequest | None) -> bool:
+        """Ask the backend to relocalize (at most once per ``relocalization_period_s``); True if asked."""
+        if request is None or frame.stamp_ns - track.last_request_ns < self.request_interval_ns:
+            return False
+        track.last_request_ns = frame.stamp_ns
+        self.publish(self.requests_pub, messages.request_to_msg(request, frame.frame_id))
+        self.stats.inc("relocalization.requests")
+        return True
 
     def _pose_pub(self, object_id: int) -> Any:  # noqa: ANN401
         if object_id not in self.pose_pubs:
@@ -405,9 +388,7 @@ class TrackingNode(UnposeNode):
     def destroy_node(self) -> None:
         """Stop the frame worker (base class), then the threads that tracked its objects."""
         super().destroy_node()
-        for pool in (self._pool, self._relocator):
-            if pool is not None:
-                pool.shutdown(wait=True, cancel_futures=True)
+        self.threads.shutdown()
 
     def snapshot(self) -> dict[str, Any]:
         """Stats plus each object's tracking state and model version."""
