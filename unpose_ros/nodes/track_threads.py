@@ -57,7 +57,7 @@ class TrackThreads:
         if self._background is None:
             msg = "relocate() needs registration: background"
             raise RuntimeError(msg)
-        track.relocating = self._background.submit(self._relocate, track, frame, mask, on_done)
+        track.relocating = self._background.submit(self._guarded, self._relocate, track, frame, mask, on_done)
 
     def _relocate(self, track: ObjectTrack, frame: RgbdFrame, mask: np.ndarray,
                   on_done: Callable[[ObjectTrack, RgbdFrame, TrackOutcome], None]) -> None:
@@ -80,8 +80,19 @@ class TrackThreads:
             if object_id in self._provisional_pending:
                 return None
             self._provisional_pending.add(object_id)
-        self._background.submit(self._provisional, object_id, frame)
+        self._background.submit(self._guarded, self._provisional, object_id, frame)
         return None
+
+    def _guarded(self, fn: Callable[..., object], *args: object) -> None:
+        """``fn(*args)`` on the background thread; an error is logged and counted, as a node worker's is.
+
+        A Future would otherwise keep the exception where nobody looks.
+        """
+        try:
+            fn(*args)
+        except Exception as err:  # noqa: BLE001
+            self.node.stats.inc("background.errors")
+            self.node.get_logger().error(f"background: {type(err).__name__}: {err}")
 
     def _provisional(self, object_id: int, frame: RgbdFrame) -> ObjectTrack | None:
         try:
