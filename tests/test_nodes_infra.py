@@ -17,7 +17,7 @@ from rclpy.parameter import Parameter
 from unpose_msgs.msg import GaussianField as GaussianFieldMsg
 
 from unpose_core.gaussians.field import GaussianArrays, GaussianField
-from unpose_core.gaussians.mapping import Keyframe
+from unpose_core.gaussians.keyframe import Keyframe
 from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.io.errors import ImageError
 from unpose_core.session import SessionConfig

@@ -18,7 +18,7 @@ from unpose_core.backend.synthetic import (
     virtual_views,
     with_pose,
 )
-from unpose_core.gaussians.mapping import Keyframe
+from unpose_core.gaussians.keyframe import Keyframe
 from unpose_core.pipeline import (
     BackendStage,
     InitialKeyframes,

@@ -16,8 +16,9 @@ from unpose_core.gaussians.camera import Roi, crop_intrinsics, mask_roi
 from unpose_core.gaussians.densify import DensifyRule, PruneRule
 from unpose_core.gaussians.errors import FieldFileError, GaussianError, MappingError, RenderError
 from unpose_core.gaussians.field import GaussianArrays, GaussianField
+from unpose_core.gaussians.keyframe import Keyframe, MappingStats
 from unpose_core.gaussians.losses import LossConfig
-from unpose_core.gaussians.mapping import Keyframe, Mapper, MappingConfig, MappingStats
+from unpose_core.gaussians.mapping import Mapper, MappingConfig
 from unpose_core.gaussians.pairs import PairList
 from unpose_core.gaussians.ply import write_gaussian_ply, write_point_cloud_ply
 from unpose_core.gaussians.render import TorchBackend, get_backend, render, render_gaussians

@@ -35,6 +35,7 @@ import torch
 from unpose_core.gaussians.backend import GaussianTensors
 from unpose_core.gaussians.render import render_gaussians
 from unpose_core.interfaces import CameraIntrinsics
+from unpose_core.sim.noise import DepthNoiseModel
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Sequence
@@ -124,10 +125,12 @@ def _render_table(rows: list[RenderTiming]) -> str:
 
 
 def _recon_table(rows: list[dict[str, float | int | str]]) -> str:
-    lines = [("| object | views | Chamfer mm (acc / comp) | F@5mm % | PSNR mask dB (warp ref.) | PSNR image dB "
-              "| depth L1 mm | coverage | Gaussians | map s |"), "|---|---|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r['object']} | {r['views']} | {r['chamfer_mm']:.2f} ({r['accuracy_mm']:.2f} / "
-              f"{r['completeness_mm']:.2f}) | {r['fscore_5mm']:.1f} | {r['psnr_mask_db']:.2f} "
+    lines = [("| object | depth | views | Chamfer mm (acc / comp) | prec / rec @2mm % | prec / rec @5mm % "
+              "| PSNR mask dB (warp ref.) | PSNR image dB "
+              "| depth L1 mm | coverage | Gaussians | map s |"), "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines += [f"| {r['object']} | {r['depth_noise']} | {r['views']} | {r['chamfer_mm']:.2f} ({r['accuracy_mm']:.2f} / "
+              f"{r['completeness_mm']:.2f}) | {r['precision_2mm']:.1f} / {r['recall_2mm']:.1f} "
+              f"| {r['precision_5mm']:.1f} / {r['recall_5mm']:.1f} | {r['psnr_mask_db']:.2f} "
               f"({r['warp_psnr_mask_db']:.2f}) "
               f"| {r['psnr_full_db']:.2f} "
               f"| {r['depth_l1_mm']:.2f} | {r['coverage']:.3f} | {r['gaussians']} | {r['map_seconds']:.1f} |"
@@ -147,6 +150,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--models", type=Path, default=None, help="YCB-V models (default ../shared/data/ycbv_models)")
     p.add_argument("--objects", nargs="+", default=list(DEFAULT_OBJECTS), help="model folder names")
     p.add_argument("--views", nargs="+", type=int, default=[1, 8, 16], help="numbers of mapped views")
+    p.add_argument("--depth-noise", nargs="+", choices=["clean", "lmo"], default=["clean"],
+                   help="depth of the mapped views: exact, and/or with the sensor noise fitted on LM-O's Kinect")
     p.add_argument("--held-out", type=int, default=4, help="held-out views per object")
     p.add_argument("--repeats", type=int, default=7, help="runs per render timing")
     p.add_argument("--threads", type=int, default=2, help="torch intra-op threads")
@@ -191,12 +196,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             log.error("models not found in %s: %s", models, ", ".join(missing))
             return 2
         rows = []
-        for obj in args.objects:
-            rows += [r.as_dict() for r in run_object(models / obj / "textured.obj", args.views,
-                                                     held_out=args.held_out, seed=args.seed)]
+        for noise_name in args.depth_noise:
+            noise = None if noise_name == "clean" else DepthNoiseModel()
+            for obj in args.objects:
+                rows += [r.as_dict() for r in run_object(models / obj / "textured.obj", args.views,
+                                                         held_out=args.held_out, seed=args.seed, noise=noise,
+                                                         noise_name=noise_name)]
         report["reconstruction"] = rows
         report["load_average_after_recon"] = os.getloadavg()
-        tables.append("## Reconstruction (320x240 views; PSNR and depth on held-out views)\n\n" + _recon_table(rows))
+        tables.append("## Reconstruction (synthetic 320x240 views, known poses; depth of the mapped views clean or "
+                      "with LM-O's noise; PSNR and depth on exact held-out views)\n\n" + _recon_table(rows))
     text = "\n\n".join(tables) + "\n"
     (args.out / "bench_field.json").write_text(json.dumps(report, indent=2) + "\n")
     (args.out / "bench_field.md").write_text("# bench-field\n\n" + text)

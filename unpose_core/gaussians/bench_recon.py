@@ -4,7 +4,9 @@ Views are ray-cast from the textured mesh (:mod:`unpose_core.sim`) on an orbit a
 (distance 0.4-0.6 m, elevation 10-60 deg). Colour is rendered at 3x and box-filtered, like a camera
 integrating over its pixels (point-sampled texture aliases: 1x vs 4x differ by ~23 dB PSNR on the
 cracker box); depth and mask are point samples. Held-out views come from a different orbit and are
-never mapped.
+never mapped. With ``noise`` (``unpose bench-field --depth-noise lmo``) the mapped views' depth gets the
+sensor noise fitted on LM-O's Kinect (:class:`unpose_core.sim.noise.DepthNoiseModel`: sigma = 3.7 mm
+at 1 m, growing with z^2, dropout, whole millimetres); held-out views and the ground truth stay exact.
 
 Metrics: Chamfer distance (mean of both directions) and F-score at 5 mm between the centres of the
 Gaussians at least 50% opaque and 200k points sampled on the mesh; on held-out views PSNR inside the
@@ -23,7 +25,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -31,7 +33,9 @@ import torch
 
 from unpose_core.eval.metrics import reconstruction_score
 from unpose_core.gaussians.camera import scale_intrinsics
-from unpose_core.gaussians.mapping import Keyframe, MappingConfig
+from unpose_core.gaussians.consistency import ConsistencyRule, consistency_pass
+from unpose_core.gaussians.keyframe import Keyframe
+from unpose_core.gaussians.mapping import MappingConfig
 from unpose_core.gaussians.render import render
 from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.sim.mesh import load_mesh
@@ -44,6 +48,7 @@ if TYPE_CHECKING:
     from unpose_core.gaussians.field import GaussianField
     from unpose_core.interfaces import FloatArray
     from unpose_core.sim.mesh import TexturedMesh
+    from unpose_core.sim.noise import DepthNoiseModel
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +71,10 @@ class ReconSchedule:
     final_lr_scale: float = 0.1
     """The final pass anneals the learning rates from 1 to this factor (cracker box, 16 views:
     25.3 -> 26.4 dB held-out masked PSNR at the same 448 steps as 20 per view + 8 per view at full rate)."""
+    consistency: ConsistencyRule = field(default_factory=ConsistencyRule)
+    """Hidden-inside removal, as the mapping stage applies it."""
+    carve_tolerance_m: float = 0.005
+    """Free-space carving by every view (the session's ``carve_tolerance_m``); 0 = none."""
 
 
 @dataclass(frozen=True)
@@ -84,10 +93,17 @@ class ReconResult:
 
     object: str
     views: int
+    depth_noise: str
+    """``clean`` or the noise preset of the mapped views' depth."""
     chamfer_mm: float
     accuracy_mm: float
     completeness_mm: float
     fscore_5mm: float
+    precision_2mm: float
+    """Share of the model's points within 2 mm of the ground-truth surface."""
+    recall_2mm: float
+    precision_5mm: float
+    recall_5mm: float
     psnr_mask_db: float
     psnr_full_db: float
     depth_l1_mm: float
@@ -103,14 +119,18 @@ class ReconResult:
         return asdict(self)
 
 
-def synth_view(mesh: TexturedMesh, T_object_camera: FloatArray, intr: CameraIntrinsics) -> View:
-    """Ray-cast one view: supersampled colour, point-sampled depth and mask."""
+def synth_view(mesh: TexturedMesh, T_object_camera: FloatArray, intr: CameraIntrinsics,
+               noise: DepthNoiseModel | None = None, rng: np.random.Generator | None = None) -> View:
+    """Ray-cast one view: supersampled colour, point-sampled depth (``noise`` added) and mask."""
     T_camera_object: FloatArray = np.asarray(np.linalg.inv(T_object_camera), dtype=np.float64)
     point = render_rgbd({1: mesh}, {1: T_camera_object}, intr)
     fine = render_rgbd({1: mesh}, {1: T_camera_object}, scale_intrinsics(intr, SUPERSAMPLING))
     s, h, w = SUPERSAMPLING, intr.height, intr.width
     color = fine.color.astype(np.float64).reshape(h, s, w, s, 3).mean(axis=(1, 3))
-    return View(np.round(color).astype(np.uint8), point.depth, point.labels == 1, T_object_camera)
+    depth = point.depth
+    if noise is not None:
+        depth = noise.apply(depth, point.labels, rng or np.random.default_rng(0)).astype(np.float32) / 1000.0
+    return View(np.round(color).astype(np.uint8), depth, point.labels == 1, T_object_camera)
 
 
 def orbit(mesh: TexturedMesh, n: int, seed: int) -> list[FloatArray]:
@@ -186,14 +206,20 @@ def _bilinear(image: np.ndarray, u: FloatArray, v: FloatArray) -> FloatArray:
 
 def reconstruct(train: list[View], intr: CameraIntrinsics, cfg: MappingConfig,
                 schedule: ReconSchedule) -> tuple[GaussianField, float]:
-    """Map the views in order; returns the field and the mapping wall time (s)."""
+    """Map the views in order, with the session's consistency pass around every optimisation.
+
+    Returns the field and the mapping wall time (s).
+    """
     t0 = time.perf_counter()
     mapper = cfg.setup()
     for v in train:
         mapper.add_keyframe(Keyframe(v.color, v.depth, v.mask, intr, v.T_object_camera))
+        consistency_pass(mapper, schedule.consistency, schedule.carve_tolerance_m)
         mapper.optimize(schedule.iterations_per_view)
     final = max(schedule.final_iterations_per_view * len(train), schedule.min_final_iterations)
+    consistency_pass(mapper, schedule.consistency, schedule.carve_tolerance_m)
     stats = mapper.optimize(final, final_lr_scale=schedule.final_lr_scale)
+    consistency_pass(mapper, schedule.consistency, schedule.carve_tolerance_m)
     log.info("mapped %d views: %d Gaussians, final loss %.4f -> %.4f", len(train), stats.num_gaussians,
              stats.first_loss, stats.last_loss)
     return mapper.field, time.perf_counter() - t0
@@ -201,8 +227,12 @@ def reconstruct(train: list[View], intr: CameraIntrinsics, cfg: MappingConfig,
 
 def run_object(mesh_path: Path, view_counts: list[int], *, held_out: int = 4, seed: int = 0,
                intr: CameraIntrinsics = CAMERA_320x240, cfg: MappingConfig | None = None,
-               schedule: ReconSchedule | None = None) -> list[ReconResult]:
-    """All view counts for one mesh (views of a smaller count are a prefix of the larger orbit's views)."""
+               schedule: ReconSchedule | None = None, noise: DepthNoiseModel | None = None,
+               noise_name: str = "lmo") -> list[ReconResult]:
+    """All view counts for one mesh (views of a smaller count are a prefix of the larger orbit's views).
+
+    ``noise`` is added to the mapped views' depth (seeded by ``seed``); ``noise_name`` labels the rows.
+    """
     cfg, schedule = cfg or MappingConfig(), schedule or ReconSchedule()
     mesh = load_mesh(mesh_path)
     name = mesh.name
@@ -210,15 +240,18 @@ def run_object(mesh_path: Path, view_counts: list[int], *, held_out: int = 4, se
     tests = [synth_view(mesh, T, intr) for T in orbit(mesh, held_out, seed + 1000)]
     results = []
     for n in view_counts:
-        train = [synth_view(mesh, T, intr) for T in orbit(mesh, n, seed)]
+        rng = np.random.default_rng(seed + 7)
+        train = [synth_view(mesh, T, intr, noise, rng) for T in orbit(mesh, n, seed)]
         field, seconds = reconstruct(train, intr, cfg, schedule)
         points, _ = field.point_cloud(0.5)
         score = reconstruction_score(points, gt_points, threshold_m=0.005)
+        fine = reconstruction_score(points, gt_points, threshold_m=0.002)
         psnr_mask, psnr_full, depth_l1, coverage = held_out_scores(field, tests, intr, cfg)
         centre = 0.5 * (mesh.vertices.max(axis=0) + mesh.vertices.min(axis=0))
         warp = warp_reference_psnr(train, tests, intr, centre)
-        result = ReconResult(name, n, score.chamfer_mm, score.accuracy_mm, score.completeness_mm, score.fscore,
-                             psnr_mask, psnr_full, depth_l1 * 1e3, warp, coverage, field.num, seconds)
+        result = ReconResult(name, n, "clean" if noise is None else noise_name, score.chamfer_mm, score.accuracy_mm,
+                             score.completeness_mm, score.fscore, fine.precision, fine.recall, score.precision,
+                             score.recall, psnr_mask, psnr_full, depth_l1 * 1e3, warp, coverage, field.num, seconds)
         log.info("%s", result)
         results.append(result)
     return results

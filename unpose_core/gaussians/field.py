@@ -29,10 +29,10 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-FILE_FORMAT_VERSION = 1
-"""Version tag stored in field files (``.npz``)."""
-_PARAM_NAMES = ("means", "log_radii", "colors", "opacity_logits")
-_PARAM_WIDTHS = {"means": 3, "log_radii": 1, "colors": 3, "opacity_logits": 1}
+FILE_FORMAT_VERSION = 2
+"""Version tag stored in field files (``.npz``); version 1 (no ``surface``) still loads."""
+_PARAM_NAMES = ("means", "log_radii", "colors", "opacity_logits", "surface")
+_PARAM_WIDTHS = {"means": 3, "log_radii": 1, "colors": 3, "opacity_logits": 1, "surface": 3}
 
 
 @dataclass(frozen=True)
@@ -60,10 +60,18 @@ def _logit(p: float) -> float:
 class GaussianField:
     """A mutable set of isotropic Gaussians of one object; structural edits bump ``version``."""
 
-    def __init__(self, means: Tensor, log_radii: Tensor, colors: Tensor, opacity_logits: Tensor) -> None:
-        """Wrap parameter tensors of shapes (N, 3), (N, 1), (N, 3), (N, 1) on one device and dtype."""
+    def __init__(self, means: Tensor, log_radii: Tensor, colors: Tensor, opacity_logits: Tensor,
+                 surface: Tensor | None = None) -> None:
+        """Wrap parameter tensors of shapes (N, 3), (N, 1), (N, 3), (N, 1)[, (N, 3)] on one device and dtype.
+
+        ``surface`` is each Gaussian's point on the object's surface, the geometry the field publishes
+        (:meth:`to_arrays`); the renderer draws the Gaussians at ``means``. Mapping keeps the two apart
+        (``MappingConfig.surface_points``) so that the colour fit, which spreads centres into a shell
+        around the surface, does not move the geometry. None = a copy of ``means``.
+        """
         n = means.shape[0]
-        for name, t in zip(_PARAM_NAMES, (means, log_radii, colors, opacity_logits), strict=True):
+        surface = means.detach().clone() if surface is None else surface
+        for name, t in zip(_PARAM_NAMES, (means, log_radii, colors, opacity_logits, surface), strict=True):
             if t.shape != (n, _PARAM_WIDTHS[name]):
                 msg = f"{name} must have shape ({n}, {_PARAM_WIDTHS[name]}), got {tuple(t.shape)}"
                 raise FieldFileError(msg)
@@ -71,6 +79,7 @@ class GaussianField:
         self.log_radii = log_radii
         self.colors = colors
         self.opacity_logits = opacity_logits
+        self.surface = surface
         self.version = 0
         """Incremented whenever Gaussians are added or removed (invalidates pair lists, optimiser state)."""
 
@@ -155,7 +164,7 @@ class GaussianField:
         return self.means.dtype
 
     def parameters(self) -> dict[str, Tensor]:
-        """Return the four parameter tensors by name (the same objects, not copies)."""
+        """Return the five parameter tensors by name (the same objects, not copies)."""
         return {name: getattr(self, name) for name in _PARAM_NAMES}
 
     def set_parameters(self, params: dict[str, Tensor]) -> None:
@@ -218,11 +227,15 @@ class GaussianField:
 
     # --- export -------------------------------------------------------------------------------------
     def to_arrays(self) -> GaussianArrays:
-        """Activated float32 numpy arrays (for the ROS message, viewers, grasp planners)."""
+        """Activated float32 numpy arrays (for the ROS message, viewers, grasp planners).
+
+        Their ``means`` are the surface points (the geometry; equal to the rendering centres unless
+        mapping keeps them apart).
+        """
         with torch.no_grad():
             g = self.activated()
             return GaussianArrays(
-                means=g.means.cpu().numpy().astype(np.float32),
+                means=self.surface.detach().cpu().numpy().astype(np.float32),
                 radii=g.radii.cpu().numpy().astype(np.float32),
                 colors=g.colors.clamp(0, 1).cpu().numpy().astype(np.float32),
                 opacities=g.opacities.cpu().numpy().astype(np.float32))
@@ -255,10 +268,11 @@ class GaussianField:
         try:
             with np.load(path, allow_pickle=False) as data:
                 version = int(data["format_version"])
-                if version != FILE_FORMAT_VERSION:
+                if version not in (1, FILE_FORMAT_VERSION):
                     msg = f"{path}: unsupported field file version {version}"
                     raise FieldFileError(msg)
-                tensors = [torch.as_tensor(data[n], device=device).to(dtype) for n in _PARAM_NAMES]
+                names = _PARAM_NAMES if version == FILE_FORMAT_VERSION else _PARAM_NAMES[:4]
+                tensors = [torch.as_tensor(data[n], device=device).to(dtype) for n in names]
         except (OSError, KeyError, ValueError, EOFError, zipfile.BadZipFile) as err:
             msg = f"cannot read Gaussian field file {path}: {err}"
             raise FieldFileError(msg) from None

@@ -84,7 +84,8 @@ class LossTerms:
 
 
 def mapping_loss(out: RenderOutput, color: Tensor, depth: Tensor, mask: Tensor, certainty: Tensor,
-                 cfg: LossConfig, depth_ref: float = 0.0) -> tuple[Tensor, LossTerms]:
+                 cfg: LossConfig, depth_ref: float = 0.0, pixel_depth_weight: Tensor | None = None,
+                 ) -> tuple[Tensor, LossTerms]:
     """Certainty-weighted, silhouette-gated L1 on depth and colour plus the silhouette term.
 
     Args:
@@ -95,6 +96,7 @@ def mapping_loss(out: RenderOutput, color: Tensor, depth: Tensor, mask: Tensor, 
         certainty: (H, W) per-pixel weight C >= 0 (1 for real frames); C = 0 removes a pixel.
         cfg: Weights and thresholds.
         depth_ref: The ``depth_sq_ref`` the render was made with (for the spread term).
+        pixel_depth_weight: (H, W) extra weight of the depth terms only (the sensor's noise); None = 1.
 
     Returns:
         The scalar loss (normalised by the mask area) and its parts as floats.
@@ -104,6 +106,8 @@ def mapping_loss(out: RenderOutput, color: Tensor, depth: Tensor, mask: Tensor, 
     has_depth = depth > 0
     gate = sil.detach() > cfg.silhouette_gate
     w_depth = certainty * (mask & has_depth & gate)
+    if pixel_depth_weight is not None:
+        w_depth = w_depth * pixel_depth_weight
     w_color = certainty * (mask & gate)
     s_safe = sil.clamp(min=1e-3)
     r_depth = out.depth / s_safe if cfg.normalize_depth else out.depth
@@ -154,7 +158,8 @@ def surface_loss(means: Tensor, T_camera_object: Tensor, intrinsics: CameraIntri
     h, w = depth.shape
     # grid_sample with align_corners=True maps -1 / +1 to the centres of the first / last pixels.
     grid = torch.stack([u.detach() / max(w - 1, 1) * 2 - 1, v.detach() / max(h - 1, 1) * 2 - 1], -1)[None, None]
-    valid_px = (mask & (depth > 0)).to(depth.dtype)
+    # Pixels without weight are not measurements: interpolating their depth would leak it into neighbours.
+    valid_px = (mask & (depth > 0) & (certainty > 0)).to(depth.dtype)
     stack = torch.stack([depth * valid_px, valid_px, certainty * valid_px])[None]  # (1, 3, H, W)
     sampled = torch.nn.functional.grid_sample(stack, grid, mode="bilinear", align_corners=True)[0, :, 0]  # (3, N)
     d_sum, support, cert = sampled

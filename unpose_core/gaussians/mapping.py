@@ -12,7 +12,7 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import torch
@@ -20,12 +20,15 @@ import torch
 from unpose_core.gaussians.adam import FieldAdam
 from unpose_core.gaussians.backend import RenderSettings
 from unpose_core.gaussians.camera import Roi, crop_intrinsics, mask_roi
+from unpose_core.gaussians.consistency import seen_through
 from unpose_core.gaussians.densify import DensifyRule, PruneRule, densify_mask, prune_keep_mask
 from unpose_core.gaussians.errors import MappingError
 from unpose_core.gaussians.field import GaussianField, rgbd_to_gaussians
+from unpose_core.gaussians.keyframe import Keyframe, MappingStats
 from unpose_core.gaussians.losses import LossConfig, LossTerms, mapping_loss, surface_loss
+from unpose_core.gaussians.normals import estimate_normals
 from unpose_core.gaussians.render import BackendName, get_backend, render
-from unpose_core.geometry.pointcloud import pixels_in_view
+from unpose_core.gaussians.sensor import DepthSensorModel
 
 if TYPE_CHECKING:
     from collections.abc import Callable, Mapping
@@ -35,31 +38,10 @@ if TYPE_CHECKING:
 
     from unpose_core.gaussians.backend import RenderOutput
     from unpose_core.gaussians.pairs import PairList
-    from unpose_core.interfaces import CameraIntrinsics, Float32Array, FloatArray, UInt8Array
+    from unpose_core.interfaces import CameraIntrinsics, Float32Array, FloatArray
 
 log = logging.getLogger(__name__)
 
-
-@dataclass(frozen=True)
-class Keyframe:
-    """One real or virtual view of the object used for mapping."""
-
-    color: UInt8Array
-    """(H, W, 3) RGB."""
-    depth: Float32Array
-    """(H, W) metres, 0 = no measurement."""
-    mask: npt.NDArray[np.bool_]
-    """(H, W) pixels of the object."""
-    intrinsics: CameraIntrinsics
-    """Camera of the images (pinhole; for ``orthographic`` views fx, fy are pixels per metre)."""
-    T_object_camera: FloatArray
-    """(4, 4) camera pose in the object frame."""
-    certainty: Float32Array | None = None
-    """(H, W) per-pixel weight C >= 0 (the prior's confidence); None = 1 everywhere."""
-    is_virtual: bool = False
-    """True for the prior's generated views."""
-    orthographic: bool = False
-    """Orthographic projection (the prior's Wonder3D views)."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +85,19 @@ class MappingConfig:
     """Keyframes are cropped to their mask's bounding box grown by this many pixels."""
     reuse_pairs: int = 5
     """Iterations a keyframe's (pixel, Gaussian) list is reused before it is rebuilt (1 = always rebuild)."""
+    surface_points: bool = True
+    """Keep each Gaussian's surface point (the published geometry, ``GaussianField.surface``) apart
+    from its rendering centre: only the depth-map surface term moves it, so it averages the views'
+    measured depth while the colour fit moves the centres as it needs (see ``unpose bench-field``)."""
+    centre_motion: Literal["free", "tangent"] = "free"
+    """``tangent``: the render loss moves each centre only within its local tangent plane (normals from
+    :mod:`unpose_core.gaussians.normals`) and the surface term alone moves it along the normal;
+    ``free``: every term moves centres in 3D (3DGS, SplaTAM, the paper)."""
+    normals_every: int = 20
+    """With ``tangent``: re-estimate the normals at least this often (steps), and whenever the field changes."""
+    depth_noise: DepthSensorModel = field(default_factory=DepthSensorModel)
+    """Depth noise of the real keyframes' camera: their depth terms weigh ``sigma(ref) / sigma(z)``
+    (:mod:`unpose_core.gaussians.sensor`; presets in ``SENSOR_PRESETS``)."""
     render: RenderSettings = field(default_factory=RenderSettings)
     """Rasterization constants (tracking must render with the same ones)."""
     backend: BackendName = "torch"
@@ -113,23 +108,6 @@ class MappingConfig:
         """Build the mapper, optionally around an existing (e.g. restored) field."""
         return self._target(self, gaussian_field)
 
-
-@dataclass(frozen=True)
-class MappingStats:
-    """Summary of one :meth:`Mapper.optimize` call."""
-
-    iterations: int
-    first_loss: float
-    """Mean loss of the first pass over the window (one iteration per keyframe)."""
-    last_loss: float
-    """Mean loss of the last pass over the window."""
-    depth_l1: float
-    """Mean over the last pass of the window of the gated depth L1 per mask pixel, metres."""
-    num_gaussians: int
-    pruned: int
-    seconds: float
-    stopped: bool = False
-    """``should_stop`` ended the call before ``iterations`` steps (``iterations`` counts those done)."""
 
 
 @dataclass
@@ -143,6 +121,8 @@ class _PreparedKeyframe:
     depth: Tensor
     mask: Tensor
     certainty: Tensor
+    depth_weight: Tensor
+    """Sensor-noise weight of each pixel's depth (1 for virtual views)."""
     T_camera_object: Tensor
     depth_ref: float
     pairs: PairList | None = None
@@ -161,8 +141,10 @@ class Mapper:
         self._next_id = 0
         self._rng = np.random.default_rng(config.seed)
         self._adam = FieldAdam(self.field, {"means": config.lr_means, "log_radii": config.lr_log_radii,
-                                            "colors": config.lr_colors, "opacity_logits": config.lr_opacity_logits})
+                                            "colors": config.lr_colors, "opacity_logits": config.lr_opacity_logits,
+                                            "surface": config.lr_means if config.surface_points else 0.0})
         self._iterations = 0
+        self._normal_cache: tuple[int, int, Tensor] | None = None
         self._backend = get_backend(config.backend, self.field.device)
 
     # --- keyframes ----------------------------------------------------------------------------------
@@ -293,17 +275,39 @@ class Mapper:
         kf = self._get(keyframe_id).source
         if kf.is_virtual or kf.orthographic or self.field.num == 0:
             return 0
+        means, radii = self.centres()
+        return self.remove_gaussians(seen_through(means, radii, kf, tolerance_m, radius_sigmas))
+
+    def real_keyframes(self) -> list[Keyframe]:
+        """The real (camera) keyframes, oldest first."""
+        return [k.source for k in self._keyframes.values() if not k.source.is_virtual and not k.source.orthographic]
+
+    def virtual_keyframe_ids(self) -> list[int]:
+        """Ids of the prior's (virtual) keyframes."""
+        return [i for i, k in self._keyframes.items() if k.source.is_virtual]
+
+    def set_weight(self, keyframe_id: int, weight: Float32Array) -> None:
+        """Replace the per-pixel weight the loss uses for a keyframe ((H, W), the keyframe's own stays its source)."""
+        kf = self._get(keyframe_id)
+        if weight.shape != kf.source.depth.shape:
+            msg = f"weight of keyframe {keyframe_id} must be {kf.source.depth.shape}, got {weight.shape}"
+            raise MappingError(msg)
+        rows, cols = kf.roi.slices
+        crop = np.ascontiguousarray(weight[rows, cols], dtype=np.float32)
+        kf.certainty = torch.as_tensor(crop, device=self.field.device).to(self.field.dtype)
+
+    def centres(self) -> tuple[FloatArray, FloatArray]:
+        """(N, 3) centres and (N,) radii of the field, float64 numpy."""
         with torch.no_grad():
             g = self.field.activated()
-            means = g.means.detach().cpu().numpy().astype(np.float64)
-            radii = g.radii.detach().cpu().numpy().astype(np.float64).reshape(-1)
-        u, v, z, inside = pixels_in_view(means, kf.T_object_camera, kf.intrinsics, self.config.render.near)
-        d = np.zeros(len(z))
-        d[inside] = kf.depth[v[inside], u[inside]]
-        seen_through = inside & (d > 0) & (z < d - np.maximum(tolerance_m, radius_sigmas * radii))
-        removed = int(seen_through.sum())
+            return (g.means.detach().cpu().numpy().astype(np.float64),
+                    g.radii.detach().cpu().numpy().astype(np.float64).reshape(-1))
+
+    def remove_gaussians(self, drop: npt.NDArray[np.bool_]) -> int:
+        """Remove the Gaussians where ``drop`` (N,) is true (with their optimiser state); returns how many."""
+        removed = int(drop.sum())
         if removed:
-            keep = torch.as_tensor(~seen_through, device=self.field.device)
+            keep = torch.as_tensor(~drop, device=self.field.device)
             self.field.keep(keep)
             self._adam.keep_rows(keep)
             for prepared in self._keyframes.values():
@@ -344,10 +348,12 @@ class Mapper:
             return torch.as_tensor(np.ascontiguousarray(a[rows, cols]), device=dev)
 
         cert = np.ones((h, w), np.float32) if kf.certainty is None else kf.certainty.astype(np.float32)
+        real = not kf.is_virtual and not kf.orthographic
+        depth_weight = self.config.depth_noise.depth_weight(kf.depth) if real else np.ones((h, w), np.float32)
         return _PreparedKeyframe(
             source=kf, roi=roi, intrinsics=crop_intrinsics(kf.intrinsics, roi),
             color=t(kf.color).to(dt) / 255.0, depth=t(kf.depth.astype(np.float32)).to(dt),
-            mask=t(kf.mask.astype(bool)), certainty=t(cert).to(dt),
+            mask=t(kf.mask.astype(bool)), certainty=t(cert).to(dt), depth_weight=t(depth_weight).to(dt),
             T_camera_object=self._pose_tensor(kf.T_object_camera), depth_ref=_median_depth(kf))
 
     def _render(self, kf: _PreparedKeyframe, *, reuse: bool) -> RenderOutput:
@@ -367,16 +373,43 @@ class Mapper:
     def _step(self, kf: _PreparedKeyframe, lr_scale: float = 1.0) -> LossTerms:
         self._adam.requires_grad()
         out = self._render(kf, reuse=True)
-        loss, terms = mapping_loss(out, kf.color, kf.depth, kf.mask, kf.certainty, self.config.loss, kf.depth_ref)
+        loss, terms = mapping_loss(out, kf.color, kf.depth, kf.mask, kf.certainty, self.config.loss, kf.depth_ref,
+                                   pixel_depth_weight=kf.depth_weight)
+        surface = None
         if self.config.loss.surface_weight > 0:
-            loss = loss + self.config.loss.surface_weight * surface_loss(
-                self.field.means, kf.T_camera_object, kf.intrinsics, kf.depth, kf.mask, kf.certainty,
-                self.config.loss.surface_band_m, orthographic=kf.source.orthographic)
-        torch.autograd.backward(loss)
+            surface = self.config.loss.surface_weight * self._surface_term(kf, self.field.means)
+        if self.config.surface_points:  # the geometry follows the measured depth alone (Adam: weight moot)
+            surface = self._surface_term(kf, self.field.surface) + (0.0 if surface is None else surface)
+        if self.config.centre_motion == "tangent":
+            torch.autograd.backward(loss)
+            normals = self._normals()
+            grad = self.field.means.grad
+            if grad is not None:
+                grad -= (grad * normals).sum(dim=1, keepdim=True) * normals
+            if surface is not None:
+                torch.autograd.backward(surface)  # the only pull along the normal
+        else:
+            torch.autograd.backward(loss if surface is None else loss + surface)
         self._adam.step(lr_scale)
         with torch.no_grad():
             self.field.colors.clamp_(0.0, 1.0)
+            if not self.config.surface_points:
+                self.field.surface.copy_(self.field.means)
         return terms
+
+    def _surface_term(self, kf: _PreparedKeyframe, points: Tensor) -> Tensor:
+        weight = kf.certainty * kf.depth_weight
+        return surface_loss(points, kf.T_camera_object, kf.intrinsics, kf.depth, kf.mask, weight,
+                            self.config.loss.surface_band_m, orthographic=kf.source.orthographic)
+
+    def _normals(self) -> Tensor:
+        """Centre normals, re-estimated when the field changed or every ``normals_every`` steps."""
+        if (self._normal_cache is None or self._normal_cache[0] != self.field.version
+                or self._iterations - self._normal_cache[1] >= self.config.normals_every):
+            means = self.field.means.detach().cpu().numpy().astype(np.float64)
+            normals = torch.as_tensor(estimate_normals(means), device=self.field.device).to(self.field.dtype)
+            self._normal_cache = (self.field.version, self._iterations, normals)
+        return self._normal_cache[2]
 
     def _add_gaussians(self, kf: Keyframe, pixels: npt.NDArray[np.bool_], budget: int) -> int:
         room = self.config.max_gaussians - self.field.num

@@ -31,7 +31,7 @@ from unpose_core.pipeline.verification import verify_candidate
 
 if TYPE_CHECKING:
     from unpose_core.backend import Backend
-    from unpose_core.gaussians.mapping import Keyframe
+    from unpose_core.gaussians.keyframe import Keyframe
     from unpose_core.interfaces import FloatArray
     from unpose_core.pipeline.config import SessionConfig
     from unpose_core.pipeline.records import InitialKeyframes, KeyframeCandidate, RelocalizationRequest

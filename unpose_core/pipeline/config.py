@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Literal
 
 from unpose_core.backend import BackendConfig
+from unpose_core.gaussians.consistency import ConsistencyRule
 from unpose_core.gaussians.mapping import MappingConfig
 from unpose_core.pipeline.identity import IdentityConfig
 from unpose_core.pipeline.masked_depth import MaskCleaningConfig
@@ -118,6 +119,8 @@ class SessionConfig:
     """At most one proposal per object per this much stamp time (the node graph's default is 0.5 s)."""
     carve_tolerance_m: float = 0.005
     """Gaussians this far in front of a real keyframe's depth are removed (0 = no carving)."""
+    consistency: ConsistencyRule = field(default_factory=ConsistencyRule)
+    """How real keyframes overrule the prior's geometry and remove floaters inside the object."""
     prior_point_weight: float = 0.05
     """Trust (ICP weight) of model surface no real keyframe measured (the prior's guesses)."""
     measured_tolerance_m: float = 0.005

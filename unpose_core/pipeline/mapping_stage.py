@@ -5,8 +5,10 @@
    (the node graph publishes the rough model in between).
 2. Integrate: keyframes the backend accepted are added at the backend's (pose-graph) poses, the
    poses of the real keyframes already in the field are updated, ``keyframe_iterations`` steps.
-3. Around every optimisation, free-space carving by every real keyframe: real depth overrules the
-   prior's guesses in front of it.
+3. Around every optimisation, multi-view consistency (:mod:`unpose_core.gaussians.consistency`):
+   free-space carving by every real keyframe (real depth overrules the prior's guesses in front of
+   it), Gaussians hidden just behind the measured surface in every real view removed, and the prior
+   views' pixels whose surface a real view measured no longer weighed.
 4. Trust: a Gaussian is measured (trust 1) when some real keyframe saw its surface within
    ``measured_tolerance_m``, else it has the prior's weight ``prior_point_weight``; tracking and
    verification lean on measured surface.
@@ -22,6 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from unpose_core.gaussians.consistency import consistency_pass, supersede_prior
 from unpose_core.geometry.pointcloud import pixels_in_view
 from unpose_core.pipeline.prior_stage import PipelineError
 from unpose_core.pipeline.records import FIRST_KEYFRAME_ID, InitialKeyframes, ModelRecord, is_real_keyframe
@@ -30,7 +33,8 @@ if TYPE_CHECKING:
     from collections.abc import Callable, Mapping
 
     from unpose_core.gaussians.field import GaussianField
-    from unpose_core.gaussians.mapping import Keyframe, Mapper, MappingStats
+    from unpose_core.gaussians.keyframe import Keyframe, MappingStats
+    from unpose_core.gaussians.mapping import Mapper
     from unpose_core.interfaces import Float32Array, FloatArray
     from unpose_core.pipeline.config import SessionConfig
     from unpose_core.pipeline.records import KeyframePosesRecord
@@ -160,6 +164,7 @@ class MappingStage:
                   final_lr_scale: float = 1.0) -> None:
         t0 = time.perf_counter()
         self._carve()
+        supersede_prior(self.mapper, self.cfg.consistency)
         kwargs = {} if should_stop is None else {"should_stop": should_stop}
         self.last_stats = self.mapper.optimize(iterations, window, final_lr_scale=final_lr_scale, **kwargs)
         self._carve()
@@ -168,9 +173,7 @@ class MappingStage:
 
     def _carve(self) -> None:
         """Step 3."""
-        if self.cfg.carve_tolerance_m <= 0:
-            return
-        removed = sum(self.mapper.carve(self._ids[k], self.cfg.carve_tolerance_m) for k in self.real_keyframes)
+        removed = consistency_pass(self.mapper, self.cfg.consistency, self.cfg.carve_tolerance_m)
         if removed:
             self._trust_version = -1
             log.debug("object %d: free-space carving removed %d Gaussians", self.object_id, removed)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from unpose_core.gaussians.field import GaussianField
-from unpose_core.gaussians.mapping import Keyframe
+from unpose_core.gaussians.keyframe import Keyframe
 from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.pipeline.mapping_stage import MappingStage
 from unpose_core.pipeline.prior_stage import PipelineError

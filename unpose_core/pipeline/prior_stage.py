@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from unpose_core.errors import UnposeError
-from unpose_core.gaussians.mapping import Keyframe
+from unpose_core.gaussians.keyframe import Keyframe
 from unpose_core.geometry.pointcloud import backproject, invert
 from unpose_core.pipeline.masked_depth import robust_mask
 from unpose_core.pipeline.records import InitialKeyframes

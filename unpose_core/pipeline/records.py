@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from unpose_core.gaussians.field import GaussianArrays
-    from unpose_core.gaussians.mapping import Keyframe
+    from unpose_core.gaussians.keyframe import Keyframe
     from unpose_core.interfaces import Float32Array, FloatArray
     from unpose_core.prior.alignment import AlignmentResult
     from unpose_core.tracking import TrackResult

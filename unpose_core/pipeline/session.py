@@ -42,7 +42,7 @@ if TYPE_CHECKING:
     import numpy.typing as npt
 
     from unpose_core.gaussians.field import GaussianField
-    from unpose_core.gaussians.mapping import Keyframe
+    from unpose_core.gaussians.keyframe import Keyframe
     from unpose_core.interfaces import FloatArray, RgbdFrame
     from unpose_core.pipeline.config import SessionConfig
     from unpose_core.prior.interface import MultiViewPrior
@@ -217,7 +217,7 @@ class ObjectSession:
 
     @staticmethod
     def _keyframe(frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray) -> Keyframe:
-        from unpose_core.gaussians.mapping import Keyframe  # noqa: PLC0415
+        from unpose_core.gaussians.keyframe import Keyframe  # noqa: PLC0415
 
         T_oc = np.linalg.inv(np.asarray(T_camera_object, dtype=np.float64))
         return Keyframe(frame.color, clean_depth(frame.depth), np.asarray(mask).astype(bool), frame.intrinsics, T_oc)

@@ -20,7 +20,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from unpose_core.gaussians.field import GaussianArrays, GaussianField
-from unpose_core.gaussians.mapping import Keyframe
+from unpose_core.gaussians.keyframe import Keyframe
 from unpose_core.geometry.pointcloud import invert, pixels_to_points
 from unpose_core.pipeline import keyframe_policy
 from unpose_core.pipeline.masked_depth import robust_mask

@@ -29,7 +29,7 @@ from unpose_ros.nodes.base import KeyedLatch, UnposeNode, latched_qos, reliable_
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from unpose_core.gaussians.mapping import Keyframe
+    from unpose_core.gaussians.keyframe import Keyframe
 
 
 @dataclass

@@ -37,7 +37,7 @@ from unpose_ros.nodes.model_store import ModelMeta, ModelStore
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
-    from unpose_core.gaussians.mapping import Keyframe
+    from unpose_core.gaussians.keyframe import Keyframe
     from unpose_core.pipeline.records import KeyframePosesRecord
 
 

@@ -19,7 +19,7 @@ from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState, ObjectSymme
 from visualization_msgs.msg import Marker, MarkerArray
 
 from unpose_core.gaussians.field import GaussianArrays
-from unpose_core.gaussians.mapping import Keyframe
+from unpose_core.gaussians.keyframe import Keyframe
 from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.io.errors import ImageError
 from unpose_core.io.messages import pose_to_matrix

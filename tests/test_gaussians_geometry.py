@@ -1,0 +1,129 @@
+"""Model geometry under noise: surface points apart from rendering centres, sensor-noise weights, normals."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pytest
+import torch
+from test_gaussians_field import RADIUS, small_field
+from test_gaussians_mapping import keyframe
+from test_gaussians_render import INTR, camera_pose, random_scene
+
+from unpose_core.gaussians import GaussianField, GaussianTensors, MappingConfig, RenderSettings, render_gaussians
+from unpose_core.gaussians.normals import estimate_normals
+from unpose_core.gaussians.sensor import SENSOR_PRESETS, DepthSensorModel
+from unpose_core.sim.noise import DepthNoiseModel
+
+if TYPE_CHECKING:
+    from pathlib import Path
+
+pytestmark = pytest.mark.usefixtures("single_torch_thread")
+
+
+def noisy(kf_az: float, kf_el: float, seed: int):
+    """A sphere view with LM-O's depth noise at the view's distance, scaled up 5x to show in a test."""
+    kf = keyframe(kf_az, kf_el)
+    rng = np.random.default_rng(seed)
+    sigma = 5 * DepthNoiseModel().b_mm_per_m2 * 1e-3 * kf.depth**2
+    depth = np.where(kf.depth > 0, kf.depth + rng.normal(0.0, 1.0, kf.depth.shape) * sigma, 0.0)
+    return dataclasses.replace(kf, depth=depth.astype(np.float32))
+
+
+def sphere_error_mm(points: np.ndarray) -> float:
+    return float(np.abs(np.linalg.norm(points, axis=1) - RADIUS).mean() * 1e3)
+
+
+def map_sphere(cfg: MappingConfig) -> GaussianField:
+    mapper = cfg.setup()
+    for i, (az, el) in enumerate(((0, 20), (60, 10), (120, 30), (180, 15), (240, 25), (300, 10))):
+        mapper.add_keyframe(noisy(az, el, seed=i))
+        mapper.optimize(10)
+    mapper.optimize(60, final_lr_scale=0.1)
+    return mapper.field
+
+
+def test_surface_points_average_noisy_depth_while_the_render_stays_the_same() -> None:
+    base = map_sphere(MappingConfig(init_budget=1500, densify_budget=500, surface_points=False))
+    split = map_sphere(MappingConfig(init_budget=1500, densify_budget=500, surface_points=True))
+    # Rendering parameters are identical: the surface points take nothing from the render loss.
+    for name in ("means", "log_radii", "colors", "opacity_logits"):
+        torch.testing.assert_close(getattr(split, name), getattr(base, name), rtol=0, atol=0)
+    torch.testing.assert_close(base.surface, base.means, rtol=0, atol=0)  # without the split they coincide
+    published = split.to_arrays().means
+    assert sphere_error_mm(published) < 0.7 * sphere_error_mm(base.to_arrays().means)
+    np.testing.assert_array_equal(published, split.surface.detach().numpy())
+
+
+def test_a_version_1_field_file_loads_with_surface_points_at_the_centres(tmp_path: Path) -> None:
+    field = small_field()
+    path = tmp_path / "old.npz"
+    arrays = {n: getattr(field, n).detach().numpy() for n in ("means", "log_radii", "colors", "opacity_logits")}
+    np.savez(path, format_version=np.int64(1), **arrays)
+    loaded = GaussianField.load(path)
+    torch.testing.assert_close(loaded.surface, field.means)
+    with torch.no_grad():
+        field.surface += 0.001
+    field.save(tmp_path / "new.npz")
+    torch.testing.assert_close(GaussianField.load(tmp_path / "new.npz").surface, field.surface)
+
+
+def test_without_color_moving_centres_geometry_gradients_are_unchanged_and_colour_no_longer_drags_centres() -> None:
+    g0 = random_scene(60, seed=1)
+    w = torch.rand(5, INTR.height, INTR.width, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+
+    def grads(settings: RenderSettings, *, colour: bool) -> list[torch.Tensor]:
+        params = [t.clone().requires_grad_() for t in (g0.means, g0.radii, g0.colors, g0.opacities)]
+        out = render_gaussians(GaussianTensors(*params), INTR, camera_pose(), settings=settings)
+        loss = (out.color * w[:3].permute(1, 2, 0)).sum() if colour else (
+            (out.depth * w[3]).sum() + (out.silhouette * w[4]).sum())
+        return list(torch.autograd.grad(loss, params))
+
+    free, split = RenderSettings(), RenderSettings(color_moves_centres=False)
+    for a, b in zip(grads(free, colour=False), grads(split, colour=False), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    colour_free, colour_split = grads(free, colour=True), grads(split, colour=True)
+    for a, b in zip(colour_free[1:], colour_split[1:], strict=True):  # radii, colours, opacities
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    # Centres keep only the part through the footprint's shape (the projection's Jacobian).
+    assert float(colour_split[0].norm()) < 0.2 * float(colour_free[0].norm())
+
+
+def test_sensor_weights_fall_with_depth_and_are_one_at_the_reference() -> None:
+    model = DepthSensorModel(weigh_depth=True)
+    depth = np.array([[0.0, 0.3, 0.5, 1.0, 2.0]], np.float32)
+    weight = model.depth_weight(depth)
+    np.testing.assert_allclose(weight, [[1.0, 1.0, 1.0, 0.25, 0.0625]], rtol=1e-5)
+    assert np.all(dataclasses.replace(model, weigh_depth=False).depth_weight(depth) == 1.0)
+    assert SENSOR_PRESETS["kinect_v1"].sigma(np.float32(1.0)) == pytest.approx(0.003693, rel=1e-4)
+    d435 = SENSOR_PRESETS["realsense_d435"]
+    assert d435.sigma(np.float32(0.5)) < d435.sigma(np.float32(1.0))
+
+
+def test_mapping_weighs_only_real_keyframes_depth_by_the_sensor_model() -> None:
+    mapper = MappingConfig(init_budget=500).setup()
+    far = keyframe(0, 20)
+    real_id = mapper.add_keyframe(far)
+    virtual_id = mapper.add_keyframe(dataclasses.replace(keyframe(90, 20), is_virtual=True), densify=False)
+    real_w = mapper._keyframes[real_id].depth_weight.numpy()  # noqa: SLF001
+    virtual_w = mapper._keyframes[virtual_id].depth_weight.numpy()  # noqa: SLF001
+    assert np.all(virtual_w == 1.0)
+    assert real_w.min() == 1.0  # the sphere views are at 0.3 m, nearer than the reference
+    weighted = dataclasses.replace(MappingConfig(init_budget=500),
+                                   depth_noise=DepthSensorModel(reference_depth_m=0.15, weigh_depth=True)).setup()
+    kf_id = weighted.add_keyframe(far)
+    w = weighted._keyframes[kf_id]  # noqa: SLF001
+    assert float(w.depth_weight[w.mask].max()) < 0.5
+
+
+def test_normals_of_a_plane_and_a_sphere() -> None:
+    rng = np.random.default_rng(0)
+    plane = np.c_[rng.uniform(-0.05, 0.05, (500, 2)), np.zeros(500)]
+    n = estimate_normals(plane)
+    np.testing.assert_allclose(np.abs(n[:, 2]), 1.0, atol=1e-9)
+    sphere = rng.normal(size=(3000, 3))
+    sphere = sphere / np.linalg.norm(sphere, axis=1, keepdims=True) * RADIUS
+    radial = np.abs(np.sum(estimate_normals(sphere) * sphere / RADIUS, axis=1))
+    assert np.median(radial) > 0.99
