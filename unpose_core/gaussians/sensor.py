@@ -36,10 +36,11 @@ class DepthSensorModel:
     """Defaults: ``kinect_v1`` (fitted on LM-O)."""
     reference_depth_m: float = 0.5
     """Depth at which a real pixel's depth weight is 1 (it is capped at 1 nearer)."""
-    weigh_depth: bool = False
+    weigh_depth: bool = True
     """Weigh real keyframes' depth terms by ``sigma(reference) / sigma(z)``; False = every pixel 1.
-    Off by default: on LM-O scene 2 (N = 16, known poses, views at 0.6-1.1 m) it changed the
-    reconstruction's Chamfer by -0.18 to +0.04 mm per object, within run-to-run spread."""
+    On LM-O scene 2 (N = 16, known poses, views at 0.6-1.1 m, surface points on) it is worth
+    0.06-0.07 mm of Chamfer (glue 2.51 -> 2.44, eggbox 3.70 -> 3.64) and about 1 point of precision
+    at 5 mm; without surface points it was neutral."""
 
     def sigma(self, depth_m: Float32Array) -> Float32Array:
         """Per-pixel noise standard deviation, metres."""
