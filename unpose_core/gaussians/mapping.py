@@ -96,7 +96,7 @@ class MappingConfig:
     normals_every: int = 20
     """With ``tangent``: re-estimate the normals at least this often (steps), and whenever the field changes."""
     depth_noise: DepthSensorModel = field(default_factory=DepthSensorModel)
-    """Depth noise of the real keyframes' camera: their depth terms weigh ``sigma(ref) / sigma(z)``
+    """Depth noise of the real keyframes' camera: their depth weighs ``sigma(ref) / sigma(z)`` in the surface term
     (:mod:`unpose_core.gaussians.sensor`; presets in ``SENSOR_PRESETS``)."""
     render: RenderSettings = field(default_factory=RenderSettings)
     """Rasterization constants (tracking must render with the same ones)."""
@@ -373,8 +373,9 @@ class Mapper:
     def _step(self, kf: _PreparedKeyframe, lr_scale: float = 1.0) -> LossTerms:
         self._adam.requires_grad()
         out = self._render(kf, reuse=True)
-        loss, terms = mapping_loss(out, kf.color, kf.depth, kf.mask, kf.certainty, self.config.loss, kf.depth_ref,
-                                   pixel_depth_weight=kf.depth_weight)
+        # The sensor's depth weights go to the surface term only: the geometry averages the views by
+        # their noise, the rendering fit stays as tuned (on views beyond 0.5 m they cost 0.1 dB).
+        loss, terms = mapping_loss(out, kf.color, kf.depth, kf.mask, kf.certainty, self.config.loss, kf.depth_ref)
         surface = None
         if self.config.loss.surface_weight > 0:
             surface = self.config.loss.surface_weight * self._surface_term(kf, self.field.means)

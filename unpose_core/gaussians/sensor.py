@@ -1,10 +1,11 @@
 """Depth sensor noise for mapping: sigma(z) = a + b z^2, and the per-pixel depth weight it implies.
 
-The depth terms of the mapping loss are L1, the negative log-likelihood of Laplace noise, whose
-scale grows with the noise: a real pixel's depth counts ``sigma(z_ref) / sigma(z)``, 1 at
-``reference_depth_m`` (where the loss weights were tuned, the synthetic benchmark's 0.4-0.6 m) and
-less farther away, so a keyframe taken at 1 m weighs about a quarter of one at 0.5 m and many
-distant views average instead of outvoting a close one. Colour and silhouette keep their weights.
+The depth-map surface term that places the model's surface points is an L1, the negative
+log-likelihood of Laplace noise, whose scale grows with the noise: a real pixel's depth counts
+``sigma(z_ref) / sigma(z)`` there, 1 at ``reference_depth_m`` and less farther away, so a keyframe
+taken at 1 m weighs about a quarter of one at 0.5 m and many distant views average instead of
+outvoting a close one. The rendering loss keeps its weights (in its depth terms too the weights cost
+the synthetic drill 0.1 dB of held-out PSNR, its views being at 0.4-0.6 m).
 
 Presets (``MappingConfig(depth_noise=SENSOR_PRESETS["realsense_d435"])`` or, in the node graph and
 the benchmark, ``--set session.mapping.depth_noise.b_per_m2=...``):
@@ -37,10 +38,10 @@ class DepthSensorModel:
     reference_depth_m: float = 0.5
     """Depth at which a real pixel's depth weight is 1 (it is capped at 1 nearer)."""
     weigh_depth: bool = True
-    """Weigh real keyframes' depth terms by ``sigma(reference) / sigma(z)``; False = every pixel 1.
-    On LM-O scene 2 (N = 16, known poses, views at 0.6-1.1 m, surface points on) it is worth
-    0.06-0.07 mm of Chamfer (glue 2.51 -> 2.44, eggbox 3.70 -> 3.64) and about 1 point of precision
-    at 5 mm; without surface points it was neutral."""
+    """Weigh real keyframes' depth in the surface term by ``sigma(reference) / sigma(z)``; False = 1.
+    Measured on LM-O scene 2 (N = 16, known poses, views at 0.6-1.1 m): no change in the surface term
+    (glue / eggbox Chamfer 2.51 / 3.70 mm either way); in the rendering loss's depth terms as well it
+    gave 2.44 / 3.64 mm but cost the synthetic drill 0.1 dB of held-out PSNR, so it stays out of those."""
 
     def sigma(self, depth_m: Float32Array) -> Float32Array:
         """Per-pixel noise standard deviation, metres."""
