@@ -127,3 +127,29 @@ def test_normals_of_a_plane_and_a_sphere() -> None:
     sphere = sphere / np.linalg.norm(sphere, axis=1, keepdims=True) * RADIUS
     radial = np.abs(np.sum(estimate_normals(sphere) * sphere / RADIUS, axis=1))
     assert np.median(radial) > 0.99
+
+
+def test_bench_field_rejects_a_bad_override_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from unpose_core.gaussians.bench import main  # noqa: PLC0415
+
+    assert main(["--out", str(tmp_path), "--skip-render", "--set", "mapping.no_such_setting=1"]) == 2
+    assert "no_such_setting" in capsys.readouterr().err
+    assert not (tmp_path / "bench_field.json").exists()
+
+
+def test_bench_field_maps_noisy_views_with_overrides(tmp_path: Path) -> None:
+    import json  # noqa: PLC0415
+
+    from conftest import SHARED_DATA  # noqa: PLC0415
+
+    from unpose_core.gaussians.bench import main  # noqa: PLC0415
+
+    if not (SHARED_DATA / "ycbv_models" / "025_mug").is_dir():
+        pytest.skip("shared YCB-V models not found")
+    args = ["--out", str(tmp_path), "--skip-render", "--objects", "025_mug", "--views", "2", "--held-out", "1",
+            "--depth-noise", "clean", "lmo"]
+    assert main([*args, "--set", "mapping.surface_points=false", "--set", "schedule.carve_tolerance_m=0"]) == 0
+    rows = json.loads((tmp_path / "bench_field.json").read_text())["reconstruction"]
+    assert [r["depth_noise"] for r in rows] == ["clean", "lmo"]
+    assert all(0 <= r["precision_2mm"] <= r["precision_5mm"] <= 100 for r in rows)
+    assert rows[0]["chamfer_mm"] != rows[1]["chamfer_mm"]  # the noise reached the mapped depth

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from unpose_core.config_overrides import OverrideError, apply_overrides
 from unpose_core.gaussians.backend import GaussianTensors
 from unpose_core.gaussians.render import render_gaussians
 from unpose_core.interfaces import CameraIntrinsics
@@ -158,13 +159,23 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--skip-render", action="store_true", help="skip the render timings")
     p.add_argument("--skip-recon", action="store_true", help="skip the reconstruction runs")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--set", dest="options", action="append", default=[], metavar="NAME=VALUE",
+                   help="override the mapping or its schedule, e.g. mapping.surface_points=false, "
+                        "schedule.carve_tolerance_m=0, schedule.consistency.remove_hidden=false (repeatable)")
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the benchmark; returns 0 on success, 2 when the models are missing."""
+    """Run the benchmark; returns 0 on success, 2 when the models are missing or an override is wrong."""
     args_list = list(sys.argv[1:] if argv is None else argv)
     args = _parser().parse_args(args_list)
+    from unpose_core.gaussians.bench_recon import FieldBenchConfig  # noqa: PLC0415
+
+    try:  # before anything slow
+        bench_cfg = apply_overrides(FieldBenchConfig(), args.options)
+    except OverrideError as err:
+        sys.stderr.write(f"unpose bench-field: {err}\n")
+        return 2
     if "OMP_WAIT_POLICY" not in os.environ and args.threads > 1:
         env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
         cmd = [sys.executable, "-m", "unpose_core.gaussians.bench", *args_list]
@@ -175,7 +186,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     report: dict[str, object] = {
         "torch": torch.__version__, "threads": torch.get_num_threads(), "machine": platform.machine(),
         "cpu_count": os.cpu_count(), "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", ""),
-        "load_average_before": os.getloadavg()}
+        "load_average_before": os.getloadavg(), "options": list(args.options)}
     tables = []
     if not args.skip_render:
         timings = []
@@ -201,7 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             for obj in args.objects:
                 rows += [r.as_dict() for r in run_object(models / obj / "textured.obj", args.views,
                                                          held_out=args.held_out, seed=args.seed, noise=noise,
-                                                         noise_name=noise_name)]
+                                                         noise_name=noise_name, cfg=bench_cfg.mapping,
+                                                         schedule=bench_cfg.schedule)]
         report["reconstruction"] = rows
         report["load_average_after_recon"] = os.getloadavg()
         tables.append("## Reconstruction (synthetic 320x240 views, known poses; depth of the mapped views clean or "

@@ -78,6 +78,14 @@ class ReconSchedule:
 
 
 @dataclass(frozen=True)
+class FieldBenchConfig:
+    """What ``unpose bench-field --set NAME=VALUE`` overrides: the mapping and its schedule."""
+
+    mapping: MappingConfig = field(default_factory=MappingConfig)
+    schedule: ReconSchedule = field(default_factory=ReconSchedule)
+
+
+@dataclass(frozen=True)
 class View:
     """One synthetic RGB-D view."""
 
