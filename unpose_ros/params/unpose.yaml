@@ -48,6 +48,13 @@
         init_budget: 12000
         densify_budget: 4000
         max_gaussians: 200000
+        surface_points: true     # the published geometry follows the measured depth, not the colour fit's shell
+        depth_noise:             # sigma(z) = a_m + b_per_m2 z^2 of the depth camera (unpose_core/gaussians/sensor.py)
+          a_m: 0.0               # LM-O's Kinect fit; a RealSense D435: a_m 0.001, b_per_m2 0.0025
+          b_per_m2: 0.003693
+      consistency:               # real views overrule the prior and remove floaters (unpose_core/gaussians/consistency.py)
+        remove_hidden: true
+        supersede: true
 
     # prior_node
     min_mask_px: 1500            # smallest mask (pixels) worth initializing from (a tiny first view makes a poor model)
