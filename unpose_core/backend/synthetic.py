@@ -31,7 +31,7 @@ DEFAULT_INTRINSICS = CameraIntrinsics(640, 480, 600.0, 600.0, 319.5, 239.5)
 
 @dataclass(frozen=True)
 class SimKeyframe:
-    """A rendered keyframe with ground truth; same fields as ``gaussians.mapping.Keyframe`` (no torch)."""
+    """A rendered keyframe with ground truth; same fields as ``gaussians.keyframe.Keyframe`` (no torch)."""
 
     color: UInt8Array
     depth: Float32Array
