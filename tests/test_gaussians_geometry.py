@@ -1,4 +1,4 @@
-"""Model geometry under noise: surface points apart from rendering centres, sensor-noise weights, normals."""
+"""Model geometry under noise: surface points apart from rendering centres, sensor-noise weights, bench-field."""
 
 from __future__ import annotations
 
@@ -10,10 +10,8 @@ import pytest
 import torch
 from test_gaussians_field import RADIUS, small_field
 from test_gaussians_mapping import keyframe
-from test_gaussians_render import INTR, camera_pose, random_scene
 
-from unpose_core.gaussians import GaussianField, GaussianTensors, MappingConfig, RenderSettings, render_gaussians
-from unpose_core.gaussians.normals import estimate_normals
+from unpose_core.gaussians import GaussianField, MappingConfig
 from unpose_core.gaussians.sensor import SENSOR_PRESETS, DepthSensorModel
 from unpose_core.sim.noise import DepthNoiseModel
 
@@ -70,27 +68,6 @@ def test_a_version_1_field_file_loads_with_surface_points_at_the_centres(tmp_pat
     torch.testing.assert_close(GaussianField.load(tmp_path / "new.npz").surface, field.surface)
 
 
-def test_without_color_moving_centres_geometry_gradients_are_unchanged_and_colour_no_longer_drags_centres() -> None:
-    g0 = random_scene(60, seed=1)
-    w = torch.rand(5, INTR.height, INTR.width, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
-
-    def grads(settings: RenderSettings, *, colour: bool) -> list[torch.Tensor]:
-        params = [t.clone().requires_grad_() for t in (g0.means, g0.radii, g0.colors, g0.opacities)]
-        out = render_gaussians(GaussianTensors(*params), INTR, camera_pose(), settings=settings)
-        loss = (out.color * w[:3].permute(1, 2, 0)).sum() if colour else (
-            (out.depth * w[3]).sum() + (out.silhouette * w[4]).sum())
-        return list(torch.autograd.grad(loss, params))
-
-    free, split = RenderSettings(), RenderSettings(color_moves_centres=False)
-    for a, b in zip(grads(free, colour=False), grads(split, colour=False), strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
-    colour_free, colour_split = grads(free, colour=True), grads(split, colour=True)
-    for a, b in zip(colour_free[1:], colour_split[1:], strict=True):  # radii, colours, opacities
-        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
-    # Centres keep only the part through the footprint's shape (the projection's Jacobian).
-    assert float(colour_split[0].norm()) < 0.2 * float(colour_free[0].norm())
-
-
 def test_sensor_weights_fall_with_depth_and_are_one_at_the_reference() -> None:
     model = DepthSensorModel(weigh_depth=True)
     depth = np.array([[0.0, 0.3, 0.5, 1.0, 2.0]], np.float32)
@@ -116,17 +93,6 @@ def test_mapping_weighs_only_real_keyframes_depth_by_the_sensor_model() -> None:
     kf_id = weighted.add_keyframe(far)
     w = weighted._keyframes[kf_id]  # noqa: SLF001
     assert float(w.depth_weight[w.mask].max()) < 0.5
-
-
-def test_normals_of_a_plane_and_a_sphere() -> None:
-    rng = np.random.default_rng(0)
-    plane = np.c_[rng.uniform(-0.05, 0.05, (500, 2)), np.zeros(500)]
-    n = estimate_normals(plane)
-    np.testing.assert_allclose(np.abs(n[:, 2]), 1.0, atol=1e-9)
-    sphere = rng.normal(size=(3000, 3))
-    sphere = sphere / np.linalg.norm(sphere, axis=1, keepdims=True) * RADIUS
-    radial = np.abs(np.sum(estimate_normals(sphere) * sphere / RADIUS, axis=1))
-    assert np.median(radial) > 0.99
 
 
 def test_bench_field_rejects_a_bad_override_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -41,10 +41,6 @@ class RenderSettings:
     """Alpha is clamped to this so that transmittance never reaches 0."""
     transmittance_min: float = 1e-4
     """A pixel stops compositing before the transmittance would fall below this."""
-    color_moves_centres: bool = True
-    """Backward only: whether the gradient of the rendered colour reaches the Gaussians' image positions.
-    False keeps colour from moving geometry (it still shapes colours, radii and opacities); the render
-    itself is the same."""
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """RGB in [0, 1] behind the Gaussians: ``color = sum(w c) + (1 - silhouette) * background``."""
 

@@ -51,16 +51,6 @@ def _segment_suffix(h: Tensor, seg_id: Tensor, seg_last: Tensor) -> Tensor:
     return total.sub_(incl).to(h.dtype)
 
 
-def _alpha_grads(gk: Tensor, w: Tensor, trans: Tensor, alpha: Tensor, raw: Tensor, pairs: PairList,
-                 alpha_max: float) -> tuple[Tensor, Tensor]:
-    """Per pair dL/d(raw alpha) and dL/dq from g_k (consumed)."""
-    # dL/dalpha_k = g_k T_k - R_k / (1 - alpha_k), R_k = sum_{j>k} g_j w_j within the pixel.
-    suffix = _segment_suffix(gk * w, pairs.seg_id, pairs.seg_last)
-    d_alpha = (gk.mul_(trans)).sub_(suffix.div_(1.0 - alpha))
-    d_raw = torch.ops.aten.hardtanh_backward(d_alpha, raw, -1.0, alpha_max)  # clamp(max=alpha_max)
-    return d_raw, d_raw * raw * -0.5  # raw = o exp(-q/2)
-
-
 class _Composite(torch.autograd.Function):
     """Autograd function: per-Gaussian 2D parameters and F features -> (F + 1, H*W) images."""
 
@@ -90,7 +80,6 @@ class _Composite(torch.autograd.Function):
         ctx.pairs = pairs
         ctx.num_gaussians = u.shape[0]
         ctx.alpha_max = settings.alpha_max
-        ctx.color_moves_centres = settings.color_moves_centres
         return out
 
     @staticmethod
@@ -103,23 +92,22 @@ class _Composite(torch.autograd.Function):
         def scatter(x: Tensor) -> Tensor:  # per pair -> per Gaussian sum
             return torch.zeros(n, dtype=x.dtype, device=x.device).scatter_add_(0, g, x)
 
-        # g_k = sum_c dL/dout_c(pixel) * f_c(k), the silhouette's feature being 1. Without
-        # color_moves_centres the centres (u, v) get the gradient of the other features only.
-        n_color = 0 if ctx.color_moves_centres else min(3, len(feat_cols))
+        # g_k = sum_c dL/dout_c(pixel) * f_c(k), the silhouette's feature being 1.
         gk = grad_out[len(feat_cols)].index_select(0, pix)
-        d_feats: list[Tensor] = [torch.empty(0)] * len(feat_cols)
-        for i in [*range(n_color, len(feat_cols)), *range(n_color)]:
-            if i == 0 and n_color:
-                gk_geo = gk.clone()
+        d_feats = []
+        for i, col in enumerate(feat_cols):
             go = grad_out[i].index_select(0, pix)
-            gk.addcmul_(go, feat_cols[i].index_select(0, g))
-            d_feats[i] = scatter(go.mul_(w))
-        d_raw, d_q = _alpha_grads(gk, w, trans, alpha, raw, pairs, ctx.alpha_max)
+            gk.addcmul_(go, col.index_select(0, g))
+            d_feats.append(scatter(go.mul_(w)))
+        # dL/dalpha_k = g_k T_k - R_k / (1 - alpha_k), R_k = sum_{j>k} g_j w_j within the pixel.
+        suffix = _segment_suffix(gk * w, pairs.seg_id, pairs.seg_last)
+        d_alpha = (gk.mul_(trans)).sub_(suffix.div_(1.0 - alpha))
+        d_raw = torch.ops.aten.hardtanh_backward(d_alpha, raw, -1.0, ctx.alpha_max)  # clamp(max=alpha_max)
         d_opacity = scatter(d_raw * gauss)
-        d_q_centre = d_q if not n_color else _alpha_grads(gk_geo, w, trans, alpha, raw, pairs, ctx.alpha_max)[1]
+        d_q = d_raw.mul_(raw).mul_(-0.5)  # raw = o exp(-q/2)
         # q = a dx^2 + 2 b dx dy + c dy^2 with dx = px - u, dy = py - v.
-        d_u = scatter((a_g * dx).addcmul_(b_g, dy).mul_(d_q_centre).mul_(-2.0))
-        d_v = scatter((b_g * dx).addcmul_(c_g, dy).mul_(d_q_centre).mul_(-2.0))
+        d_u = scatter((a_g * dx).addcmul_(b_g, dy).mul_(d_q).mul_(-2.0))
+        d_v = scatter((b_g * dx).addcmul_(c_g, dy).mul_(d_q).mul_(-2.0))
         d_qdx = d_q * dx
         d_a = scatter(d_qdx * dx)
         d_b = scatter(d_qdx.mul_(dy).mul_(2.0))

@@ -29,7 +29,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from unpose_core.geometry.pointcloud import pixels_in_view
+from unpose_core.geometry.pointcloud import backproject_pixels, pixels_in_view, pixels_to_points, transform
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -149,11 +149,7 @@ def measured_points(real_keyframes: Sequence[Keyframe], per_view: int = 20_000) 
         if len(rows) > per_view:
             pick = np.random.default_rng(i).choice(len(rows), per_view, replace=False)
             rows, cols = rows[pick], cols[pick]
-        z = kf.depth[rows, cols].astype(np.float64)
-        k = kf.intrinsics
-        pc = np.stack([(cols - k.cx) * z / k.fx, (rows - k.cy) * z / k.fy, z], axis=1)
-        T = np.asarray(kf.T_object_camera, dtype=np.float64)
-        clouds.append(pc @ T[:3, :3].T + T[:3, 3])
+        clouds.append(transform(kf.T_object_camera, backproject_pixels(kf.depth, kf.intrinsics, rows, cols)))
     return np.concatenate(clouds) if clouds else np.zeros((1, 3)) + np.inf
 
 
@@ -166,11 +162,12 @@ def superseded_pixels(virtual: Keyframe, real_keyframes: Sequence[Keyframe], rul
     if not len(rows) or not real_keyframes:
         return out
     z = virtual.depth[rows, cols].astype(np.float64)
-    k = virtual.intrinsics
-    scale = np.ones_like(z) if virtual.orthographic else z
-    points_c = np.stack([(cols - k.cx) * scale / k.fx, (rows - k.cy) * scale / k.fy, z], axis=1)
-    T = np.asarray(virtual.T_object_camera, dtype=np.float64)
-    points = points_c @ T[:3, :3].T + T[:3, 3]
+    if virtual.orthographic:  # fx, fy are pixels per metre: the rays are parallel
+        k = virtual.intrinsics
+        points_c = np.stack([(cols - k.cx) / k.fx, (rows - k.cy) / k.fy, z], axis=1)
+    else:
+        points_c = pixels_to_points(cols, rows, z, virtual.intrinsics)
+    points = transform(virtual.T_object_camera, points_c)
     hit = np.zeros(len(z), dtype=bool)
     for kf in real_keyframes:
         valid, dz = depth_offsets(points, kf)
@@ -204,7 +201,5 @@ def consistency_pass(mapper: Mapper, rule: ConsistencyRule, carve_tolerance_m: f
         means, _ = mapper.centres()
         removed += mapper.remove_gaussians(hidden_inside(means, real, rule))
     if carve_tolerance_m > 0:
-        for kf in real:
-            means, radii = mapper.centres()
-            removed += mapper.remove_gaussians(seen_through(means, radii, kf, carve_tolerance_m))
+        removed += sum(mapper.carve(kf_id, carve_tolerance_m) for kf_id in mapper.keyframe_ids)
     return removed

@@ -12,7 +12,7 @@ import dataclasses
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -26,7 +26,6 @@ from unpose_core.gaussians.errors import MappingError
 from unpose_core.gaussians.field import GaussianField, rgbd_to_gaussians
 from unpose_core.gaussians.keyframe import Keyframe, MappingStats
 from unpose_core.gaussians.losses import LossConfig, LossTerms, mapping_loss, surface_loss
-from unpose_core.gaussians.normals import estimate_normals
 from unpose_core.gaussians.render import BackendName, get_backend, render
 from unpose_core.gaussians.sensor import DepthSensorModel
 
@@ -89,12 +88,6 @@ class MappingConfig:
     """Keep each Gaussian's surface point (the published geometry, ``GaussianField.surface``) apart
     from its rendering centre: only the depth-map surface term moves it, so it averages the views'
     measured depth while the colour fit moves the centres as it needs (see ``unpose bench-field``)."""
-    centre_motion: Literal["free", "tangent"] = "free"
-    """``tangent``: the render loss moves each centre only within its local tangent plane (normals from
-    :mod:`unpose_core.gaussians.normals`) and the surface term alone moves it along the normal;
-    ``free``: every term moves centres in 3D (3DGS, SplaTAM, the paper)."""
-    normals_every: int = 20
-    """With ``tangent``: re-estimate the normals at least this often (steps), and whenever the field changes."""
     depth_noise: DepthSensorModel = field(default_factory=DepthSensorModel)
     """Depth noise of the real keyframes' camera: their depth weighs ``sigma(ref) / sigma(z)`` in the surface term
     (:mod:`unpose_core.gaussians.sensor`; presets in ``SENSOR_PRESETS``)."""
@@ -144,7 +137,6 @@ class Mapper:
                                             "colors": config.lr_colors, "opacity_logits": config.lr_opacity_logits,
                                             "surface": config.lr_means if config.surface_points else 0.0})
         self._iterations = 0
-        self._normal_cache: tuple[int, int, Tensor] | None = None
         self._backend = get_backend(config.backend, self.field.device)
 
     # --- keyframes ----------------------------------------------------------------------------------
@@ -381,16 +373,7 @@ class Mapper:
             surface = self.config.loss.surface_weight * self._surface_term(kf, self.field.means)
         if self.config.surface_points:  # the geometry follows the measured depth alone (Adam: weight moot)
             surface = self._surface_term(kf, self.field.surface) + (0.0 if surface is None else surface)
-        if self.config.centre_motion == "tangent":
-            torch.autograd.backward(loss)
-            normals = self._normals()
-            grad = self.field.means.grad
-            if grad is not None:
-                grad -= (grad * normals).sum(dim=1, keepdim=True) * normals
-            if surface is not None:
-                torch.autograd.backward(surface)  # the only pull along the normal
-        else:
-            torch.autograd.backward(loss if surface is None else loss + surface)
+        torch.autograd.backward(loss if surface is None else loss + surface)
         self._adam.step(lr_scale)
         with torch.no_grad():
             self.field.colors.clamp_(0.0, 1.0)
@@ -402,15 +385,6 @@ class Mapper:
         weight = kf.certainty * kf.depth_weight
         return surface_loss(points, kf.T_camera_object, kf.intrinsics, kf.depth, kf.mask, weight,
                             self.config.loss.surface_band_m, orthographic=kf.source.orthographic)
-
-    def _normals(self) -> Tensor:
-        """Centre normals, re-estimated when the field changed or every ``normals_every`` steps."""
-        if (self._normal_cache is None or self._normal_cache[0] != self.field.version
-                or self._iterations - self._normal_cache[1] >= self.config.normals_every):
-            means = self.field.means.detach().cpu().numpy().astype(np.float64)
-            normals = torch.as_tensor(estimate_normals(means), device=self.field.device).to(self.field.dtype)
-            self._normal_cache = (self.field.version, self._iterations, normals)
-        return self._normal_cache[2]
 
     def _add_gaussians(self, kf: Keyframe, pixels: npt.NDArray[np.bool_], budget: int) -> int:
         room = self.config.max_gaussians - self.field.num
