@@ -84,8 +84,7 @@ class LossTerms:
 
 
 def mapping_loss(out: RenderOutput, color: Tensor, depth: Tensor, mask: Tensor, certainty: Tensor,
-                 cfg: LossConfig, depth_ref: float = 0.0, pixel_depth_weight: Tensor | None = None,
-                 ) -> tuple[Tensor, LossTerms]:
+                 cfg: LossConfig, depth_ref: float = 0.0) -> tuple[Tensor, LossTerms]:
     """Certainty-weighted, silhouette-gated L1 on depth and colour plus the silhouette term.
 
     Args:
@@ -96,7 +95,6 @@ def mapping_loss(out: RenderOutput, color: Tensor, depth: Tensor, mask: Tensor, 
         certainty: (H, W) per-pixel weight C >= 0 (1 for real frames); C = 0 removes a pixel.
         cfg: Weights and thresholds.
         depth_ref: The ``depth_sq_ref`` the render was made with (for the spread term).
-        pixel_depth_weight: (H, W) extra weight of the depth terms only (the sensor's noise); None = 1.
 
     Returns:
         The scalar loss (normalised by the mask area) and its parts as floats.
@@ -106,8 +104,6 @@ def mapping_loss(out: RenderOutput, color: Tensor, depth: Tensor, mask: Tensor, 
     has_depth = depth > 0
     gate = sil.detach() > cfg.silhouette_gate
     w_depth = certainty * (mask & has_depth & gate)
-    if pixel_depth_weight is not None:
-        w_depth = w_depth * pixel_depth_weight
     w_color = certainty * (mask & gate)
     s_safe = sil.clamp(min=1e-3)
     r_depth = out.depth / s_safe if cfg.normalize_depth else out.depth
