@@ -62,6 +62,32 @@ def test_latest_only_worker_drops_the_oldest_pending_item_and_counts_it(context:
     node.destroy_node()
 
 
+def test_worker_drops_only_droppable_items_and_keeps_an_objects_state(context: Context) -> None:
+    """A flood of candidates must not push an object's initialisation out of a full queue."""
+    node = UnposeNode("test_worker_droppable", context=context)
+    gate, handled = threading.Event(), []
+
+    def slow(items: list[tuple[str, int]]) -> None:
+        gate.wait(5)
+        handled.extend(items)
+
+    worker = node.make_worker("w", slow, capacity=2, batch=True, droppable=lambda e: e[0] == "candidate")
+    worker.submit(("candidate", 0))  # taken by the thread, which now blocks
+    time.sleep(0.2)
+    assert worker.submit(("views", 1))
+    assert worker.submit(("candidate", 2))
+    assert not worker.submit(("candidate", 3))   # full: the oldest candidate (2) goes, not the views
+    assert not worker.submit(("first", 4))       # full: candidate 3 goes
+    assert worker.submit(("poses", 5))           # only state left to drop: kept, the queue grows
+    gate.set()
+    deadline = time.monotonic() + 5
+    while not worker.idle and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert handled == [("candidate", 0), ("views", 1), ("first", 4), ("poses", 5)]
+    assert node.stats.get("w.dropped") == 2
+    node.destroy_node()
+
+
 def test_worker_survives_a_failing_item_and_counts_the_error(context: Context) -> None:
     node = UnposeNode("test_worker_errors", context=context)
     done: list[int] = []

@@ -54,7 +54,10 @@ class BackendNode(UnposeNode):
         self._model_versions: dict[int, int] = {}
         self.poses_pub = KeyedLatch(self, KeyframePoses, "unpose/keyframe_poses", depth)
         self.reloc_pub = self.create_publisher(ObjectArray, "unpose/relocalization", reliable_qos(10))
-        self.worker = self.make_worker("backend", self._handle, capacity=self.param("queue_size", 64), batch=True)
+        # Only candidates and relocalization requests may be dropped (the next ones follow); views, first
+        # keyframes and models are an object's state.
+        self.worker = self.make_worker("backend", self._handle, capacity=self.param("queue_size", 64), batch=True,
+                                       droppable=lambda event: event[0] in ("candidate", "lost"))
         self.create_subscription(PriorViews, "unpose/prior_views", lambda m: self.worker.submit(("views", m)),
                                  latched_qos(depth))
         self.create_subscription(KeyframeMsg, "unpose/keyframes", lambda m: self.worker.submit(("first", m)),

@@ -123,7 +123,13 @@ class NodeStats:
 
 
 class Worker(Generic[T]):
-    """One background thread fed by a bounded queue; full queue = drop the oldest item (counted).
+    """One background thread fed by a bounded queue; full queue = drop the oldest droppable item (counted).
+
+    ``droppable(item)`` says which items may go when the queue is full (default: any). Items it keeps
+    (an object's initialisation, its pose graph) are never dropped; the queue then holds more than
+    ``capacity`` for a while: their producers send a few per object, where keyframe candidates come
+    several a second and may be dropped (issue 17: a flood of candidates pushed a drill's
+    initialisation out of the mapping queue, and the drill never got a model).
 
     ``handler`` gets a list: one item, or with ``batch=True`` everything pending at once (mapping
     coalesces keyframes into one optimization). Exceptions of the handler are logged and counted as
@@ -135,12 +141,13 @@ class Worker(Generic[T]):
     """
 
     def __init__(self, node: UnposeNode, name: str, handler: Callable[[list[T]], None], *, capacity: int = 1,
-                 batch: bool = False) -> None:
+                 batch: bool = False, droppable: Callable[[T], bool] | None = None) -> None:
         """Create (not start) the worker."""
         if capacity < 1:
             msg = f"worker capacity must be >= 1, got {capacity}"
             raise ValueError(msg)
         self.node, self.name, self.handler, self.batch = node, name, handler, batch
+        self._droppable = droppable
         self._queue: deque[T] = deque()
         self._capacity = capacity
         self._cond = threading.Condition()
@@ -157,9 +164,7 @@ class Worker(Generic[T]):
     def submit(self, item: T) -> bool:
         """Queue ``item``; returns False when an older pending item had to be dropped for it."""
         with self._cond:
-            dropped = len(self._queue) >= self._capacity
-            if dropped:
-                self._queue.popleft()
+            dropped = len(self._queue) >= self._capacity and self._drop_oldest()
             self._queue.append(item)
             self._cond.notify()
         self.node.stats.inc(f"{self.name}.submitted")
@@ -168,6 +173,17 @@ class Worker(Generic[T]):
             self.node.warn_throttled(f"{self.name}.dropped", f"{self.name}: worker busy, dropped the oldest pending "
                                      f"item ({self.node.stats.get(self.name + '.dropped')} so far)")
         return not dropped
+
+    def _drop_oldest(self) -> bool:
+        """Remove the oldest droppable pending item (under the lock); False when none may go."""
+        if self._droppable is None:
+            self._queue.popleft()
+            return True
+        for i, pending in enumerate(self._queue):
+            if self._droppable(pending):
+                del self._queue[i]
+                return True
+        return False
 
     @property
     def idle(self) -> bool:
@@ -280,9 +296,9 @@ class UnposeNode(Node):
 
     # --- workers and publishing ---------------------------------------------------------------------
     def make_worker(self, name: str, handler: Callable[[list[T]], None], *, capacity: int = 1,
-                    batch: bool = False) -> Worker[T]:
+                    batch: bool = False, droppable: Callable[[T], bool] | None = None) -> Worker[T]:
         """Create and start a worker that :meth:`destroy_node` stops."""
-        worker: Worker[T] = Worker(self, name, handler, capacity=capacity, batch=batch)
+        worker: Worker[T] = Worker(self, name, handler, capacity=capacity, batch=batch, droppable=droppable)
         self._workers.append(worker)
         worker.start()
         return worker

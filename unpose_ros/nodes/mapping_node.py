@@ -80,7 +80,9 @@ class MappingNode(UnposeNode):
         self._stopping = threading.Event()
         self.field_pub = KeyedLatch(self, GaussianFieldMsg, "unpose/gaussian_fields", depth)
         self.cloud_pub = KeyedLatch(self, PointCloud2, "unpose/completed_clouds", depth)
-        self.worker = self.make_worker("mapping", self._handle, capacity=self.param("queue_size", 64), batch=True)
+        # Only candidates may be dropped: views, first keyframes, poses and refine requests are an object's state.
+        self.worker = self.make_worker("mapping", self._handle, capacity=self.param("queue_size", 64), batch=True,
+                                       droppable=lambda event: event[0] == "candidate")
         self._restore()
         self.create_subscription(PriorViews, "unpose/prior_views", lambda m: self.worker.submit(("views", m)),
                                  latched_qos(depth))
