@@ -301,3 +301,38 @@ def test_the_measured_share_is_reused_while_the_same_side_is_seen_and_recomputed
     stage.set_model(ModelRecord(1, 2, arrays, np.ones(n, np.float32)))
     share_at(36.5)
     assert len(calls) == 3  # a new model is measured again
+
+
+def test_no_keyframe_candidates_once_the_object_has_the_most_keyframes_the_backend_takes() -> None:
+    """Past ``max_keyframes`` the backend refuses every candidate: proposing them only loads the graph."""
+    from scipy.spatial.transform import Rotation  # noqa: PLC0415
+    from test_prior_embedded_shapes import INTR, box_mesh  # noqa: PLC0415
+
+    from unpose_core.gaussians.field import GaussianArrays  # noqa: PLC0415
+    from unpose_core.interfaces import RgbdFrame  # noqa: PLC0415
+    from unpose_core.pipeline.records import CANDIDATE_ID_BIT, ModelRecord  # noqa: PLC0415
+    from unpose_core.pipeline.tracking_stage import TrackingStage  # noqa: PLC0415
+    from unpose_core.sim.render import render_rgbd  # noqa: PLC0415
+
+    mesh = box_mesh()
+    pts, cols = mesh.sample_surface(20_000, seed=0)
+    n = len(pts)
+    arrays = GaussianArrays(pts.astype(np.float32), np.full(n, 0.002, np.float32),
+                            (cols / 255.0).astype(np.float32), np.full(n, 0.9, np.float32))
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("xyz", [-120.0, 0.0, 30.0], degrees=True).as_matrix()
+    T[:3, 3] = [0.0, 0.0, 0.55]
+    r = render_rgbd({1: mesh}, {1: T}, INTR)
+    away = np.eye(4)
+    away[:3, 3] = [0.0, 0.0, 0.5]  # keyframes that saw the object from far off this view: a new side
+
+    def candidate(keyframes: int) -> bool:
+        stage = TrackingStage(SessionConfig(symmetry=None, max_keyframes=2, keyframe_min_score=0.0), 1)
+        stage.set_model(ModelRecord(1, 1, arrays, np.ones(n, np.float32)))
+        stage.set_keyframe_poses({0: away, **{CANDIDATE_ID_BIT + k: away for k in range(keyframes - 1)}})
+        assert stage.tracker is not None
+        stage.tracker.reset(T)
+        return stage.track(RgbdFrame(10**9, "camera", r.color, r.depth, INTR), r.labels == 1).candidate is not None
+
+    assert candidate(1)
+    assert not candidate(2)

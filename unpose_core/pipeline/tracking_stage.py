@@ -347,7 +347,8 @@ class TrackingStage:
                 return TrackOutcome(result, request=self._request(frame, mask, result))
             return TrackOutcome(result)
         propose = self.cfg.auto_keyframes if propose is None else propose
-        if not propose and not force:
+        # At max_keyframes the backend refuses every candidate: proposing more would only load three nodes.
+        if not force and (not propose or len(self.real_keyframes) >= self.cfg.max_keyframes):
             return TrackOutcome(result)
         interval_ns = round(self.cfg.keyframe_min_interval_s * 1e9)
         too_soon = (self._last_candidate_ns is not None and 0 <= frame.stamp_ns - self._last_candidate_ns < interval_ns)
