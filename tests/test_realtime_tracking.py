@@ -119,3 +119,29 @@ def test_a_provisional_model_is_never_registered_and_without_a_first_view_the_re
     assert stage.tracker.T_camera_object is None  # no way to carry the pose: the next frame registers
     result = stage.track(*frame(2)).result
     assert result.state == TrackingState.OK and result.registered
+
+
+@pytest.mark.parametrize("window", [15, 0], ids=["retrack", "retrack-off"])
+def test_after_a_brief_loss_tracking_resumes_from_the_last_healthy_pose_without_a_registration(window: int) -> None:
+    """A frame whose depth is wrong (a glitch) loses the object; the next good frame tracks again by ICP."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    cfg = SessionConfig(symmetry=None)
+    stage = TrackingStage(replace(cfg, tracker=replace(cfg.tracker, retrack_frames=window)), 1)
+    stage.set_model(mesh_record())
+    assert stage.tracker is not None
+    stage.tracker.reset(pose(0))
+    for k in range(3):
+        assert stage.track(*frame(k), defer_registration=True).result.state == TrackingState.OK
+    f, mask = frame(3)
+    glitch = RgbdFrame(f.stamp_ns, f.frame_id, f.color, np.where(mask, f.depth + 0.08, f.depth), INTR)
+    assert stage.track(glitch, mask, defer_registration=True).result.state == TrackingState.RELOCALIZING
+    stage.tracker.state = TrackingState.LOST  # as a background registration of the glitch leaves it
+    after = stage.track(*frame(4), defer_registration=True).result
+    if window == 0:
+        assert after.state == TrackingState.RELOCALIZING  # waits for a global registration
+        return
+    assert after.state == TrackingState.OK and not after.registered and stage.tracker.registrations == 0
+    assert after.T_camera_object is not None
+    t_mm, r_deg = errors(after.T_camera_object, pose(4))
+    assert t_mm < 5.0 and r_deg < 3.0

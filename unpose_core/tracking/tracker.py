@@ -68,6 +68,10 @@ class TrackerConfig:
     """Health (a) of a guided fit: the guess vouches for the rotation, so a young model that explains only
     part of a new side still places it (LM-O references at their true pose: 0.31-0.62; the backend's
     verification is the gate before fusion)."""
+    retrack_frames: int = 15
+    """After a loss, frames in which ICP from the last healthy pose is tried before a global registration
+    (0 = never): a brief occlusion or a bad depth frame ends without a 0.2-0.5 s registration, and a
+    provisional model, which is never registered, gets its object back."""
     velocity_damping: float = 0.7
     """Share of the last inter-frame motion the prediction repeats (1 = constant velocity)."""
     seed: int = 0
@@ -97,6 +101,8 @@ class Tracker:
         self.frames = 0
         self.registrations = 0
         self._last_points: FloatArray | None = None
+        self._last_healthy: tuple[FloatArray, int] | None = None
+        """The last accepted pose and its frame number (for :attr:`TrackerConfig.retrack_frames`)."""
         self.set_model(model, gaussian_field)
 
     def set_model(self, model: ObjectModel, gaussian_field: GaussianField | None = None) -> None:
@@ -114,6 +120,7 @@ class Tracker:
     def reset(self, T_camera_object: FloatArray | None = None) -> None:
         """Forget the motion; with a pose (e.g. from relocalization) continue tracking from it."""
         self._T_prev = None
+        self._last_healthy = None
         self.T_camera_object = None if T_camera_object is None else np.asarray(T_camera_object, np.float64)
         self.state = TrackingState.UNINITIALIZED if T_camera_object is None else TrackingState.OK
 
@@ -173,19 +180,48 @@ class Tracker:
             if kept and self._healthy(inliers, disc):
                 return self._accept(T, score, inliers, disc, registered=False, t0=t0)
             log.debug("track check failed (inliers %.2f, discrepancy %.1f mm): re-registering", inliers, disc * 1e3)
-        if guess is not None and self.cfg.guided is not None:
-            fit = self._guided_fit(obs, np.asarray(guess, np.float64), self.cfg.guided)
-            if fit is not None:
-                T, score, inliers, disc = fit
-                self._T_prev = None  # the guess, not the motion model, placed it
-                return self._accept(T, score, inliers, disc, registered=False, t0=t0)
-            log.debug("guided fit not healthy: re-registering")
+        recovered = self._retrack(frame, mask, obs, t0) if guess is None else self._guided(obs, guess, t0)
+        if recovered is not None:
+            return recovered
         if not register:
             self.state = TrackingState.RELOCALIZING
             self._T_prev = None
             return TrackResult(self.T_camera_object, TrackingState.RELOCALIZING, 0.0, 0.0, float("inf"),
                                seconds=time.perf_counter() - t0, reason="registration deferred")
         return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0)
+
+    def _retrack(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], obs: ObjectObservation,
+                 t0: float) -> TrackResult | None:
+        """Shortly after a loss: ICP from the last healthy pose; the result if healthy, else None."""
+        if self.state == TrackingState.OK or self._last_healthy is None:
+            return None  # tracking from the prediction just ran (or nothing was ever tracked)
+        T, frame_no = self._last_healthy
+        if self.frames - frame_no > self.cfg.retrack_frames:
+            return None
+        T_last = T
+        for refiner in self.refiners:
+            T = refiner.refine(frame, np.asarray(mask, bool), obs, T)
+        score, inliers, disc = self.health(obs, T)
+        # It stands in for a registration, so registration's bar; and ICP that turned far from the last
+        # pose found another fit (an object back 40 deg away converged 90 deg off yet passed the health check).
+        if (score < self.cfg.min_registration_score or not self._healthy(inliers, disc)
+                or rotation_angle_deg(T[:3, :3], T_last[:3, :3]) > self.cfg.guess_cone_deg):
+            return None
+        result = self._accept(T, score, inliers, disc, registered=False, t0=t0)
+        self._T_prev = None  # no velocity across the gap
+        return result
+
+    def _guided(self, obs: ObjectObservation, guess: FloatArray, t0: float) -> TrackResult | None:
+        """The guess fitted with its rotation as a prior; the result if healthy, else None."""
+        if self.cfg.guided is None:
+            return None
+        fit = self._guided_fit(obs, np.asarray(guess, np.float64), self.cfg.guided)
+        if fit is None:
+            log.debug("guided fit not healthy: re-registering")
+            return None
+        T, score, inliers, disc = fit
+        self._T_prev = None  # the guess, not the motion model, placed it
+        return self._accept(T, score, inliers, disc, registered=False, t0=t0)
 
     def _guided_fit(self, obs: ObjectObservation, guess: FloatArray,
                     cfg: GuidedFitConfig) -> tuple[FloatArray, float, float, float] | None:
@@ -231,6 +267,7 @@ class Tracker:
             self._T_prev = self.T_camera_object
         self.T_camera_object = T
         self.state = TrackingState.OK
+        self._last_healthy = (T, self.frames)
         pts = self._last_points
         cov = None if pts is None else self.icp.covariance(pts[:: max(1, len(pts) // 1000)], T)
         return TrackResult(T, TrackingState.OK, score, inliers, disc, registered=registered,
