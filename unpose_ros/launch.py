@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
-from unpose_ros.nodes.runner import DEFAULT_NODES, NODES
+from unpose_ros.nodes.runner import DEFAULT_NODES, EXECUTORS, NODES
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -60,6 +60,8 @@ class LaunchConfig:
     """Write each process's output to ``<log_dir>/<name>.log`` instead of this terminal."""
     background_nice: int = 10
     """Niceness of the :data:`BACKGROUND_NODES` processes (0 = same priority as tracking; composed: unused)."""
+    executor: str = "events"
+    """The nodes' rclpy executor (``unpose node --executor``): events or threads."""
 
 
 @dataclass
@@ -102,12 +104,13 @@ class Launcher:
         ros += ["-r", f"__ns:={cfg.namespace}"] if cfg.namespace else []
         ros += list(cfg.ros_args)
         base = [sys.executable, "-m", "unpose_ros.nodes.runner"]
+        executor = ["--executor", cfg.executor]
         if cfg.composed:
-            return {"composed": [*base, *cfg.nodes, *ros]}
+            return {"composed": [*base, *cfg.nodes, *executor, *ros]}
         # `nice` execs the node (same pid, signals unchanged), so every thread it starts inherits the priority.
         nice = shutil.which("nice") if cfg.background_nice > 0 else None
         return {name: [*([nice, "-n", str(cfg.background_nice)] if nice and name in BACKGROUND_NODES else []),
-                       *base, name, *ros] for name in cfg.nodes}
+                       *base, name, *executor, *ros] for name in cfg.nodes}
 
     def _spawn(self, name: str, argv: list[str]) -> subprocess.Popen[bytes]:
         log = None
@@ -197,6 +200,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-dir", type=Path, default=None, help="per-process log files instead of the terminal")
     p.add_argument("--background-nice", type=int, default=10,
                    help="niceness of prior, mapping and backend (0 = as tracking): tracking gets the cores first")
+    p.add_argument("--executor", choices=EXECUTORS, default="events",
+                   help="the nodes' rclpy executor: events (C++, the default) or threads (Python)")
     return p
 
 
@@ -208,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     a = build_parser().parse_args(own)
     nodes = [*a.nodes, *(["segmenter"] if a.segmenter == "tabletop" and "segmenter" not in a.nodes else [])]
     cfg = LaunchConfig(tuple(nodes), a.composed, a.params, a.model_dir, a.namespace, tuple(ros_args), a.grace,
-                       a.respawn, a.log_dir, a.background_nice)
+                       a.respawn, a.log_dir, a.background_nice, a.executor)
     try:
         launcher = Launcher(cfg)
     except ValueError as err:

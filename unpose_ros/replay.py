@@ -49,7 +49,7 @@ from unpose_ros.conversions import matrix_from_pose, point_cloud2_to_arrays
 from unpose_ros.launch import DEFAULT_PARAMS, LaunchConfig, Launcher
 from unpose_ros.msg_types import message_class
 from unpose_ros.nodes.base import latched_qos, reliable_qos
-from unpose_ros.nodes.runner import NODES
+from unpose_ros.nodes.runner import EXECUTORS, NODES
 from unpose_ros.replay_scoring import report, score_objects
 
 if TYPE_CHECKING:
@@ -101,6 +101,8 @@ class ReplayConfig:
     ros_args: tuple[str, ...] = ()
     background_nice: int = 10
     """Niceness of the model-building nodes (``unpose launch --background-nice``)."""
+    executor: str = "events"
+    """The nodes' rclpy executor (``unpose launch --executor``)."""
 
 
 class Replay(Node):
@@ -309,7 +311,7 @@ def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
         launcher = Launcher(LaunchConfig(composed=cfg.composed, params_file=cfg.params_file,
                                          model_dir=str(cfg.out / "models"), namespace=cfg.namespace,
                                          ros_args=launch_ros_args(cfg), log_dir=cfg.out / "logs",
-                                         background_nice=cfg.background_nice))
+                                         background_nice=cfg.background_nice, executor=cfg.executor))
         launcher.start()
     context = Context()
     rclpy.init(context=context)
@@ -390,11 +392,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print results.json instead of the tables")
     p.add_argument("--background-nice", type=int, default=10,
                    help="niceness of prior, mapping and backend (as unpose launch; 0 = as tracking)")
+    p.add_argument("--executor", choices=EXECUTORS, default="events",
+                   help="the nodes' rclpy executor (as unpose launch)")
     a = p.parse_args(own)
     out = a.out or Path(tempfile.mkdtemp(prefix="unpose_replay_"))
     signal.signal(signal.SIGTERM, _interrupt)  # as Ctrl-C: the launched graph is stopped, not orphaned
     cfg = ReplayConfig(a.bag, out, a.rate, a.models, not a.no_launch, a.composed, a.params, max_frames=a.max_frames,
-                       loops=a.loops, storage=a.storage, ros_args=tuple(ros_args), background_nice=a.background_nice)
+                       loops=a.loops, storage=a.storage, ros_args=tuple(ros_args), background_nice=a.background_nice,
+                       executor=a.executor)
     try:
         results = run_replay(cfg)
     except (UnposeError, OSError) as err:

@@ -1,6 +1,12 @@
 """Run nodes: one per process (``unpose node tracking``), or several composed in one process.
 
-``unpose node all`` / ``unpose node prior mapping`` compose them on a MultiThreadedExecutor.
+``unpose node all`` / ``unpose node prior mapping`` compose them in one process.
+
+The executor is rclpy's events executor (``--executor events``, the default): it dispatches from C++
+without rebuilding a wait set in Python on every message. The Python MultiThreadedExecutor
+(``--executor threads``) spent 65 % of the tracking node's GIL time on that rebuild at 30 Hz (issue
+17, py-spy ``--gil``), time the frames' tracking waited for. The events executor runs callbacks one
+at a time on one thread, so every callback here only converts or queues; the work is on workers.
 
 Each node's heavy work runs on its own worker thread, so the executor threads only move messages.
 
@@ -26,7 +32,8 @@ from typing import TYPE_CHECKING
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException, MultiThreadedExecutor
+from rclpy.experimental import EventsExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from unpose_core.errors import UnposeError
@@ -54,7 +61,21 @@ def node_class(name: str) -> type[UnposeNode]:
     return getattr(import_module(module), cls)  # type: ignore[no-any-return]
 
 
-def run(names: Sequence[str], argv: Sequence[str] | None = None) -> int:
+EXECUTORS = ("events", "threads")
+"""``--executor`` choices: rclpy's events executor, or its Python MultiThreadedExecutor."""
+
+
+def make_executor(kind: str, nodes: int) -> Executor:
+    """The executor the nodes spin on (see the module docstring)."""
+    if kind == "events":
+        return EventsExecutor()
+    if kind == "threads":
+        return MultiThreadedExecutor(num_threads=max(2, 2 * nodes))
+    msg = f"executor must be one of {', '.join(EXECUTORS)}, not {kind!r}"
+    raise ValueError(msg)
+
+
+def run(names: Sequence[str], argv: Sequence[str] | None = None, executor_kind: str = "events") -> int:
     """Create the named nodes in one process and spin them until SIGINT/SIGTERM.
 
     ``argv`` holds ROS arguments (``--ros-args -p x:=1 --params-file f.yaml -r a:=b``); None = sys.argv.
@@ -64,7 +85,7 @@ def run(names: Sequence[str], argv: Sequence[str] | None = None) -> int:
     stop = _install_signal_handlers()
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes: list[UnposeNode] = []
-    executor = MultiThreadedExecutor(num_threads=max(2, 2 * len(names)))
+    executor = make_executor(executor_kind, len(names))
     rc = 0
     try:
         for name in names:
@@ -108,7 +129,7 @@ def _install_signal_handlers() -> threading.Event:
     return stop
 
 
-def _shutdown(executor: MultiThreadedExecutor, nodes: list[UnposeNode]) -> None:
+def _shutdown(executor: Executor, nodes: list[UnposeNode]) -> None:
     """Executor first (and its running callbacks), then the nodes and their workers, then rclpy."""
     executor.shutdown(timeout_sec=5)
     # rclpy's shutdown does not wait for callbacks already handed to the thread pool (private, hence getattr).
@@ -138,8 +159,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 epilog="ROS arguments follow --ros-args, e.g. --ros-args --params-file "
                                        "unpose_ros/params/unpose.yaml -r /camera/camera/color/image_raw:=/rgb")
     p.add_argument("names", nargs="+", choices=[*NODES, "all"], help="nodes to run in this process")
-    names = p.parse_args(own).names
-    return run(list(DEFAULT_NODES) if "all" in names else names, ros_args)
+    p.add_argument("--executor", choices=EXECUTORS, default="events",
+                   help="events = rclpy's C++ events executor; threads = the Python MultiThreadedExecutor")
+    a = p.parse_args(own)
+    return run(list(DEFAULT_NODES) if "all" in a.names else a.names, ros_args, a.executor)
 
 
 if __name__ == "__main__":

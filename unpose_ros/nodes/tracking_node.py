@@ -29,7 +29,6 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.parameter import Parameter
 from std_msgs.msg import Header
 from tf2_msgs.msg import TFMessage
@@ -116,8 +115,10 @@ class TrackingNode(UnposeNode):
         self.get_logger().info(f"ICP kernels ({icp_kernels.backend()}) ready in {icp_kernels.warm_up():.1f} s")
         if model_dir:
             self._restore(ModelStore(model_dir))
-        self.create_subscription(GaussianFieldMsg, "unpose/gaussian_fields", self._on_field, latched_qos(depth),
-                                 callback_group=MutuallyExclusiveCallbackGroup())
+        # Swaps take 0.2-0.5 s (closest-point tables): on their own worker, never in an executor callback.
+        self.model_worker = self.make_worker("models", self._apply_fields, capacity=64, batch=True)
+        self.create_subscription(GaussianFieldMsg, "unpose/gaussian_fields", self.model_worker.submit,
+                                 latched_qos(depth))
         self.create_subscription(KeyframePoses, "unpose/keyframe_poses", self._on_poses, latched_qos(depth))
         self.create_subscription(ObjectArray, "unpose/relocalization", self._on_relocalization, reliable_qos(10))
         self.create_subscription(Header, "unpose/capture_keyframe", self._on_capture, reliable_qos(10))
@@ -170,13 +171,19 @@ class TrackingNode(UnposeNode):
         self.symmetries = KeyedLatch(self, ObjectSymmetry, "unpose/symmetries", depth)
         self.pose_pubs: dict[int, Any] = {}
 
-    def _on_field(self, msg: GaussianFieldMsg) -> None:
-        # Runs on an executor thread (own callback group), beside the frame worker: the swap takes the lock.
-        try:
-            self._set_model(messages.model_from_msg(msg))
-        except ValueError as err:
-            self.stats.inc("models.bad")
-            self.get_logger().warning(f"object {msg.object_id}: unusable model v{msg.version}: {err}")
+    def _apply_fields(self, msgs: list[GaussianFieldMsg]) -> None:
+        """The newest pending model of each object (older pending versions are superseded), beside the frames."""
+        newest: dict[int, GaussianFieldMsg] = {}
+        for msg in msgs:
+            if msg.object_id not in newest or msg.version >= newest[msg.object_id].version:
+                newest[msg.object_id] = msg
+        self.stats.inc("models.superseded", len(msgs) - len(newest))
+        for msg in newest.values():
+            try:
+                self._set_model(messages.model_from_msg(msg))
+            except ValueError as err:
+                self.stats.inc("models.bad")
+                self.get_logger().warning(f"object {msg.object_id}: unusable model v{msg.version}: {err}")
         self.publish_stats()  # at once: replays wait for tracking to hold the model
 
     def _set_model(self, record: ModelRecord) -> None:
