@@ -78,6 +78,30 @@ def test_pose_and_transform_roundtrip_4x4(quat: list[float], t: list[float]) -> 
     np.testing.assert_allclose(cv.matrix_from_transform(ts), T, atol=1e-9)
 
 
+@given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1))
+@settings(max_examples=200, deadline=None)
+def test_closed_form_quaternions_match_scipy(quat: list[float]) -> None:
+    """The nodes' closed-form conversions give scipy's quaternion (qw >= 0) and rotation matrix."""
+    from unpose_core.io.messages import matrix_to_pose  # noqa: PLC0415
+
+    R = Rotation.from_quat(quat)
+    T = np.eye(4)
+    T[:3, :3] = R.as_matrix()
+    expected = R.as_quat() * (1 if R.as_quat()[3] >= 0 else -1)
+    q = np.array(matrix_to_pose(T)[1])
+    assert np.allclose(q, expected, atol=1e-12) or (abs(q[3]) < 1e-9 and np.allclose(q, -expected, atol=1e-12))
+    np.testing.assert_allclose(cv.matrix_from_pose(cv.pose_from_matrix(T))[:3, :3], R.as_matrix(), atol=1e-12)
+
+
+@pytest.mark.parametrize("R", [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0]),
+                               np.eye(3) + 1e-4 * np.arange(9).reshape(3, 3)], ids=["x180", "y180", "z180", "skewed"])
+def test_half_turns_and_a_non_orthonormal_rotation_convert_to_the_nearest_rotation(R: np.ndarray) -> None:
+    T = np.eye(4)
+    T[:3, :3] = R
+    nearest = Rotation.from_matrix(R).as_matrix()
+    np.testing.assert_allclose(cv.matrix_from_pose(cv.pose_from_matrix(T))[:3, :3], nearest, atol=1e-9)
+
+
 def test_point_cloud2_carries_xyz_rgb_and_extra_fields() -> None:
     rng = np.random.default_rng(1)
     xyz = rng.normal(size=(50, 3)).astype(np.float32)

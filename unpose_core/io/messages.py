@@ -7,6 +7,7 @@ without ROS); the rclpy builders live in ``unpose_ros.conversions``.
 
 from __future__ import annotations
 
+import math
 from typing import Any, Protocol
 
 import numpy as np
@@ -75,24 +76,52 @@ def intrinsics_from_camera_info(msg: Any) -> CameraIntrinsics:  # noqa: ANN401
 
 def pose_to_matrix(position: Any, orientation: Any) -> FloatArray:  # noqa: ANN401
     """Point (x, y, z) + quaternion (x, y, z, w) as a 4x4 transform."""
-    from scipy.spatial.transform import Rotation  # noqa: PLC0415
-
-    T = np.eye(4)
-    quat = [orientation.x, orientation.y, orientation.z, orientation.w]
-    if not np.isclose(np.linalg.norm(quat), 1.0, atol=1e-3):
-        msg = f"quaternion {quat} is not unit length"
+    x, y, z, w = float(orientation.x), float(orientation.y), float(orientation.z), float(orientation.w)
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if not abs(norm - 1.0) <= 1e-3:  # also NaN
+        msg = f"quaternion {[x, y, z, w]} is not unit length"
         raise ValueError(msg)
-    T[:3, :3] = Rotation.from_quat(quat).as_matrix()
-    T[:3, 3] = [position.x, position.y, position.z]
-    return T
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    # Closed form, not scipy's Rotation: a node converts a dozen poses per object and frame (issue 17).
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), float(position.x)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), float(position.y)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), float(position.z)],
+        [0.0, 0.0, 0.0, 1.0]])
 
 
 def matrix_to_pose(T: npt.ArrayLike) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
-    """4x4 rigid transform as ((x, y, z), (qx, qy, qz, qw)) with qw >= 0."""
-    from scipy.spatial.transform import Rotation  # noqa: PLC0415
+    """4x4 rigid transform as ((x, y, z), (qx, qy, qz, qw)) with qw >= 0.
 
+    A rotation part that is not orthonormal (to 1e-6) is replaced by its nearest rotation (scipy).
+    """
     M = np.asarray(T, dtype=np.float64)
-    q = Rotation.from_matrix(M[:3, :3]).as_quat()
-    if q[3] < 0:
-        q = -q
-    return (float(M[0, 3]), float(M[1, 3]), float(M[2, 3])), (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+    R = M[:3, :3]
+    if float(np.abs(R @ R.T - np.eye(3)).max()) > 1e-6 or np.linalg.det(R) < 0:
+        from scipy.spatial.transform import Rotation  # noqa: PLC0415
+
+        qx, qy, qz, qw = (float(v) for v in Rotation.from_matrix(R).as_quat())
+    else:
+        qx, qy, qz, qw = _quaternion_of_rotation(R.tolist())
+    if qw < 0:
+        qx, qy, qz, qw = -qx, -qy, -qz, -qw
+    return (float(M[0, 3]), float(M[1, 3]), float(M[2, 3])), (qx, qy, qz, qw)
+
+
+def _quaternion_of_rotation(m: list[list[float]]) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of an orthonormal 3x3 (Shepperd: divide by the largest of the four terms)."""
+    trace = m[0][0] + m[1][1] + m[2][2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = ((m[2][1] - m[1][2]) / s, (m[0][2] - m[2][0]) / s, (m[1][0] - m[0][1]) / s, 0.25 * s)
+    elif m[0][0] > m[1][1] and m[0][0] > m[2][2]:
+        s = 2.0 * math.sqrt(1.0 + m[0][0] - m[1][1] - m[2][2])
+        q = (0.25 * s, (m[0][1] + m[1][0]) / s, (m[0][2] + m[2][0]) / s, (m[2][1] - m[1][2]) / s)
+    elif m[1][1] > m[2][2]:
+        s = 2.0 * math.sqrt(1.0 + m[1][1] - m[0][0] - m[2][2])
+        q = ((m[0][1] + m[1][0]) / s, 0.25 * s, (m[1][2] + m[2][1]) / s, (m[0][2] - m[2][0]) / s)
+    else:
+        s = 2.0 * math.sqrt(1.0 + m[2][2] - m[0][0] - m[1][1])
+        q = ((m[0][2] + m[2][0]) / s, (m[1][2] + m[2][1]) / s, 0.25 * s, (m[1][0] - m[0][1]) / s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return q[0] / n, q[1] / n, q[2] / n, q[3] / n
