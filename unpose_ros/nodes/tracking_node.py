@@ -271,8 +271,11 @@ class TrackingNode(UnposeNode):
         self.publish(self.objects_pub, ObjectArray(header=cv.header(frame.stamp_ns, camera_frame), objects=states))
         if transforms:
             self.publish(self.tf_pub, TFMessage(transforms=transforms))
-        self.publish(self.markers_pub, messages.markers(states, frame.stamp_ns, camera_frame))
-        self.publish(self.detections_pub, detections_from_states(states, cv.header(frame.stamp_ns, camera_frame)))
+        # Built only for a reader (rviz, a grasp pipeline): 1-3 ms of message building per frame otherwise.
+        if self.markers_pub.get_subscription_count():
+            self.publish(self.markers_pub, messages.markers(states, frame.stamp_ns, camera_frame))
+        if self.detections_pub.get_subscription_count():
+            self.publish(self.detections_pub, detections_from_states(states, cv.header(frame.stamp_ns, camera_frame)))
         self.stats.inc("frames.tracked")
         self.stats.timing("frame_latency", time.perf_counter() - received)
 
