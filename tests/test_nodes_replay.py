@@ -37,12 +37,13 @@ def test_lockstep_replay_records_outputs_and_scores_every_object(ros_env: dict[s
 
 @pytest.mark.slow
 def test_real_time_replay_drops_frames_instead_of_queueing_them(ros_env: dict[str, str], tmp_path: Path) -> None:
-    out = subprocess.run([*UNPOSE, "replay", str(SAMPLE_BAG), "--rate", "1", "--out", str(tmp_path)],
+    out = subprocess.run([*UNPOSE, "replay", str(SAMPLE_BAG), "--rate", "10", "--out", str(tmp_path)],
                          capture_output=True, text=True, env=ros_env, check=False, timeout=900)
     assert out.returncode == 0, out.stdout + out.stderr
     results = json.loads((tmp_path / "results.json").read_text())
     tracking = results["nodes"]["unpose_tracking"]["counters"]
-    # 150 frames at 10 Hz into a tracker slower than 100 ms/frame: the latest-only queue drops, counted
+    # 150 frames at 100 Hz (the bag's 10 Hz, ten times as fast) into a tracker slower than 10 ms/frame
+    # (three objects, decoding): the latest-only queue drops, counted
     assert tracking["tracking.dropped"] > 0
     assert tracking["tracking.submitted"] == tracking["tracking.dropped"] + results["frames_with_output"] + \
         tracking.get("frames.bad", 0)

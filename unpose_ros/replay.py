@@ -33,7 +33,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import rclpy
 from rclpy.context import Context
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import Executor, ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2
@@ -298,8 +299,12 @@ def play(node: Replay, groups: list[tuple[int, int, list[Any]]], cfg: ReplayConf
 
 
 def launch_ros_args(cfg: ReplayConfig) -> tuple[str, ...]:
-    """The graph's ROS arguments: in lockstep every frame waits for its answer, so no registration is deferred."""
-    lockstep = ("-p", "registration:=inline") if cfg.rate <= 0 else ()
+    """The graph's ROS arguments: in lockstep every frame waits for its answer, so no registration is deferred.
+
+    Nor is a new object tracked against a provisional model: lockstep waits for its first real model (a
+    provisional pose made the replay take that wait for done, and LM-O's sparse frames lost every object).
+    """
+    lockstep = ("-p", "registration:=inline", "-p", "provisional_tracking:=false") if cfg.rate <= 0 else ()
     return (*lockstep, *cfg.ros_args)  # the user's come last and win
 
 
@@ -320,9 +325,11 @@ def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
         with BagReader(cfg.bag) as bag, BagWriter(cfg.out / "bag", cfg.storage) as writer:  # type: ignore[arg-type]
             gt = ground_truth(bag, writer)
             node = Replay(cfg, bag, writer, context)
-            executor = SingleThreadedExecutor(context=context)
+            # The C++ events executor: the Python one's wait-set rebuild per recorded message took CPU from the graph.
+            executor = EventsExecutor(context=context)
             executor.add_node(node)
-            spinner = threading.Thread(target=_spin, args=(executor,), daemon=True)
+            stop_spinning = threading.Event()
+            spinner = threading.Thread(target=_spin, args=(executor, stop_spinning), daemon=True)
             spinner.start()
             groups = frame_groups(bag, node.frame_topics)
             groups = groups[: cfg.max_frames] if cfg.max_frames else groups
@@ -339,6 +346,8 @@ def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
             node.wait_for(lambda: last in node.objects, cfg.frame_timeout_s)
             time.sleep(2.5)  # the nodes' last ~/stats
             play_s = time.monotonic() - t_play
+            stop_spinning.set()  # the events executor's shutdown waits for a spin() elsewhere to end
+            spinner.join(5.0)
             executor.shutdown(timeout_sec=5)
             with node.lock:
                 objects, clouds, stats = dict(node.objects), dict(node.clouds), dict(node.stats)
@@ -362,10 +371,11 @@ def run_replay(cfg: ReplayConfig) -> dict[str, Any]:
     return results
 
 
-def _spin(executor: SingleThreadedExecutor) -> None:
-    """Spin until the context shuts down (an interrupted replay shuts it down under the spinner)."""
+def _spin(executor: Executor, stop: threading.Event) -> None:
+    """Spin in short slices until ``stop`` or the context shuts down (an interrupted replay shuts it down)."""
     with contextlib.suppress(ExternalShutdownException):
-        executor.spin()
+        while not stop.is_set() and executor.context.ok():
+            executor.spin_once(timeout_sec=0.1)
 
 
 def _interrupt(signum: int, _frame: object) -> None:
