@@ -121,6 +121,29 @@ def test_a_provisional_model_is_never_registered_and_without_a_first_view_the_re
     assert result.state == TrackingState.OK and result.registered
 
 
+def test_a_lost_provisional_model_is_registered_against_its_own_surface_in_the_background() -> None:
+    stage = TrackingStage(SessionConfig(symmetry=None), 1)
+    f0, m0 = frame(0)
+    assert stage.start_provisional(f0, m0)
+    assert stage.tracker is not None
+    first = stage.tracker.T_camera_object.copy()
+    moved = first.copy()
+    moved[:3, 3] += [0.1, 0.0, 0.0]  # 10 cm off: farther than ICP reaches (a jump of the camera)
+    stage.tracker.reset(moved)
+    f1, m1 = frame(1)
+    deferred = stage.track(f1, m1, defer_registration=True)
+    assert deferred.result.state == TrackingState.RELOCALIZING and stage.tracker.registrations == 0
+    relocated = stage.relocate(f1, m1)
+    assert relocated.result.state == TrackingState.OK and stage.tracker.registrations == 1
+    assert relocated.candidate is None and relocated.request is None  # nothing learnt from it
+    assert stage.provisional is not None and stage.version == 0
+    # The provisional frame is the first view's: the motion found is frame 0 -> frame 1's
+    expected = pose(1) @ np.linalg.inv(pose(0)) @ first
+    assert relocated.result.T_camera_object is not None
+    t_mm, r_deg = errors(relocated.result.T_camera_object, expected)
+    assert t_mm < 5.0 and r_deg < 3.0
+
+
 @pytest.mark.parametrize("window", [15, 0], ids=["retrack", "retrack-off"])
 def test_after_a_brief_loss_tracking_resumes_from_the_last_healthy_pose_without_a_registration(window: int) -> None:
     """A frame whose depth is wrong (a glitch) loses the object; the next good frame tracks again by ICP."""
@@ -145,3 +168,27 @@ def test_after_a_brief_loss_tracking_resumes_from_the_last_healthy_pose_without_
     assert after.T_camera_object is not None
     t_mm, r_deg = errors(after.T_camera_object, pose(4))
     assert t_mm < 5.0 and r_deg < 3.0
+
+
+@pytest.mark.parametrize("offset_m", [0.04, 0.06])
+@pytest.mark.parametrize("second_chance", [True, False], ids=["second-chance", "frame-icp-only"])
+def test_a_failed_frame_check_gets_a_second_chance_from_registrations_longer_icp(offset_m: float,
+                                                                                  second_chance: bool) -> None:
+    """A prediction 4-6 cm off: the frame ICP falls short, the longer ICP from the same start lands, no registration."""
+    from dataclasses import replace  # noqa: PLC0415
+
+    cfg = SessionConfig(symmetry=None)
+    stage = TrackingStage(replace(cfg, tracker=replace(cfg.tracker, second_chance_icp=second_chance)), 1)
+    stage.set_model(mesh_record())
+    assert stage.tracker is not None
+    off = pose(0).copy()
+    off[:3, 3] += [offset_m, 0.0, 0.0]
+    stage.tracker.reset(off)
+    result = stage.track(*frame(0), defer_registration=True).result
+    assert stage.tracker.registrations == 0 and not result.registered
+    if not second_chance:
+        assert result.state == TrackingState.RELOCALIZING  # a background registration would be next
+        return
+    assert result.state == TrackingState.OK and result.T_camera_object is not None
+    t_mm, r_deg = errors(result.T_camera_object, pose(0))
+    assert t_mm < 2.0 and r_deg < 1.0

@@ -270,7 +270,12 @@ class TrackingStage:
         except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
             result = TrackResult(tracker.T_camera_object, TrackingState.LOST, 0.0, 0.0, float("inf"),
                                  reason=f"{type(err).__name__}: {err}")
-        if provisional:  # the first view's surface: tracked, never registered, nothing learnt from it
+        if provisional:  # the first view's surface: tracked, nothing learnt from it
+            if result.state == TrackingState.RELOCALIZING and defer_registration:
+                # Registered against that surface in the background (relocate): inline it would hold up every
+                # frame, and without it an object lost before its first model (the bag's loop jump) stayed
+                # lost until that model came, 150-180 frames later.
+                return TrackOutcome(result)
             return TrackOutcome(self._provisional_result(frame.stamp_ns, result))
         if result.state == TrackingState.RELOCALIZING:
             return TrackOutcome(result)
@@ -301,6 +306,8 @@ class TrackingStage:
             tracker.state = TrackingState.LOST
             result = TrackResult(last, TrackingState.LOST, 0.0, 0.0, float("inf"),
                                  reason=f"{type(err).__name__}: {err}")
+        if self.provisional is not None:  # no keyframes and no backend request from a provisional model
+            return TrackOutcome(self._provisional_result(frame.stamp_ns, result))
         result = self._keep_branch(result)
         return self._outcome(frame, mask, result, None, propose=False, force=False)
 
