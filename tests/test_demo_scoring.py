@@ -113,3 +113,29 @@ def test_replay_scores_against_the_bop_models_and_uses_their_symmetries() -> Non
     table = replay_scoring.report({"end_to_end_latency_ms": {}, "published": 8, "frames": 8, "bag": "x", "rate": 0,
                            "play_seconds": 1.0, "frames_with_output": 8, "objects": rows, "nodes": {}})
     assert "| ADD(-S) AUC |" in table and "| BOP model (3000) | discrete (1) |" in table
+
+
+def test_the_provisional_models_frame_and_the_real_models_are_each_tied_to_ground_truth() -> None:
+    stamps = [i * NS // 10 for i in range(10)]
+    gt = {s: {1: _pose((0.0, 0.1 * i, 0.0), (0.05, 0.0, 0.8))} for i, s in enumerate(stamps)}
+    # Frames 0-3 against the provisional model (version 0, its own frame), then the real model's frame,
+    # 6 cm away; frame 7 is 2 cm off in the real frame.
+    T_gt_provisional = _pose((0.3, -0.2, 0.1), (0.01, 0.02, -0.03))
+    T_gt_model = _pose((0.3, -0.2, 0.1), (0.01, 0.02, 0.03))
+    objects: dict[int, dict[int, Any]] = {}
+    for i, s in enumerate(stamps):
+        T = gt[s][1] @ (T_gt_provisional if i < 4 else T_gt_model)
+        if i == 7:
+            T = T.copy()
+            T[0, 3] += 0.02
+        objects[s] = {1: (T, ObjectState.TRACKING_OK, 0 if i < 4 else 1 + i // 6)}
+    row = replay_scoring.score_objects(gt, objects, {}, MODELS, stamps)["1"]
+    assert row["provisional_ok"] == 4 and row["ok"] == 10
+    assert row["frame_jump_mm"] == pytest.approx(60.0, abs=0.5)
+    # 8 scored frames (the two ties are not), all exact but frame 7.
+    assert row["add_median_mm"] == pytest.approx(0.0, abs=1e-6)
+    assert row["add_auc"] == pytest.approx(100.0 * (7 + 0.8) / 8, abs=1.0)
+    # Scored across the jump with one tie, as before, the real model's frames would all be 6 cm off.
+    single = {s: {1: (T, st)} for s, ((T, st, _),) in ((s, tuple(o.values())) for s, o in objects.items())}
+    old = replay_scoring.score_objects(gt, single, {}, MODELS, stamps)["1"]
+    assert old["add_median_mm"] > 50.0

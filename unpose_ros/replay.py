@@ -117,7 +117,7 @@ class Replay(Node):
         self.frame_topics = [t for t in topics.FrameTopics().resolve(bag.topics).as_tuple() if t in bag.topics]
         self.pubs = {t: self.create_publisher(message_class(bag.topics[t][0]), t, reliable_qos(10))
                      for t in self.frame_topics}
-        self.objects: dict[int, dict[int, tuple[np.ndarray, int]]] = {}
+        self.objects: dict[int, dict[int, tuple[np.ndarray, int, int]]] = {}  # pose, state, model_version
         """stamp -> object id -> (T_camera_object, tracking state)."""
         self.arrival: dict[int, float] = {}
         self.published_at: dict[int, float] = {}
@@ -157,7 +157,8 @@ class Replay(Node):
         if topic == "unpose/objects":
             msg = deserialize_message(raw, ObjectArray)
             stamp = stamp_to_ns(msg.header.stamp)
-            poses = {int(o.object_id): (matrix_from_pose(o.pose.pose), int(o.tracking_state)) for o in msg.objects
+            poses = {int(o.object_id): (matrix_from_pose(o.pose.pose), int(o.tracking_state), int(o.model_version))
+                     for o in msg.objects
                      if o.tracking_state not in (ObjectState.TRACKING_UNINITIALIZED, ObjectState.TRACKING_INITIALIZING)}
             waiting = {int(o.object_id): -1 for o in msg.objects
                        if o.tracking_state == ObjectState.TRACKING_INITIALIZING}

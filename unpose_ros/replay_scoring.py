@@ -28,21 +28,34 @@ def report(results: dict[str, Any]) -> str:
     lines = [f"replayed {results['published']} of {results['frames']} frames of {results['bag']} at rate "  # noqa: ISC004
              f"{results['rate']} in {results['play_seconds']:.1f} s; {results['frames_with_output']} ObjectArrays; "
              f"end-to-end latency {latency}{tracked}", ""]
-    rows = ["| object | GT frames | estimated | tracked ok | ADD AUC | ADD-S AUC | ADD(-S) AUC | ADD med mm | "  # noqa: ISC004
+    rows = ["| object | GT frames | estimated | tracked ok (provisional) | frame jump mm | ADD AUC | ADD-S AUC | "  # noqa: ISC004
+            "ADD(-S) AUC | ADD med mm | "
             "ADD-S med mm | ADD(-S) med mm | last pose (x y z m) | model points | symmetry |",
-            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---|"]
+            "|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|---|---|"]
     for object_id, r in sorted(results["objects"].items(), key=lambda kv: int(kv[0])):
         pose = " ".join(f"{v:.3f}" for v in r["last_position"]) if r["last_position"] else "-"
-        rows.append(f"| {object_id} | {r['gt_frames']} | {r['estimated']} | {r['ok']} | {r['add_auc']:.1f} | "
+        jump = f"{r['frame_jump_mm']:.0f}" if "frame_jump_mm" in r else "-"
+        rows.append(f"| {object_id} | {r['gt_frames']} | {r['estimated']} | {r['ok']} ({r.get('provisional_ok', 0)}) | "
+                    f"{jump} | {r['add_auc']:.1f} | "
                     f"{r['adds_auc']:.1f} | {r.get('add_s_auc', float('nan')):.1f} | {r['add_median_mm']:.1f} | "
                     f"{r['adds_median_mm']:.1f} | {r.get('add_s_median_mm', float('nan')):.1f} | {pose} | "
                     f"{r['model_points']} | {r.get('symmetry', 'n/a')} |")
-    return "\n".join([*lines, *rows, "", stats_table(results["nodes"])])
+    note = ("(provisional: OK frames against the first view's surface, model version 0; frame jump: how far the "
+            "published object frame moved when the first real model came; each frame is tied to GT at its own "
+            "first good estimate)")
+    return "\n".join([*lines, *rows, note, "", stats_table(results["nodes"])])
 
 
 def score_objects(gt: dict[int, dict[int, np.ndarray]], objects: dict[int, dict[int, Any]],
                   clouds: dict[int, np.ndarray], models: Path | None, stamps: list[int]) -> dict[str, Any]:
-    """ADD / ADD-S per GT object over the replayed frames (only TRACKING_OK poses count; others = inf)."""
+    """ADD / ADD-S per GT object over the replayed frames (only TRACKING_OK poses count; others = inf).
+
+    ``objects``: stamp -> object id -> (``T_camera_object``, tracking state[, model version]). The
+    system's object frame is its own, so it is tied to the GT model's at the first good estimate; a
+    provisional model (version 0) has a frame of its own that the first real model replaces (a
+    documented jump of the published frame, "What a grasp planner reads"), so each of the two is tied
+    at its own first good estimate. A tie frame is not scored.
+    """
     out: dict[str, Any] = {}
     ids = sorted({i for s in stamps for i in gt.get(s, {})})
     infos = {}
@@ -64,8 +77,12 @@ def score_objects(gt: dict[int, dict[int, np.ndarray]], objects: dict[int, dict[
         if not ok:
             continue
         row["last_position"] = [float(v) for v in est[ok[-1]][0][:3, 3]]
-        # The estimate's object frame is tied to the GT model frame at the first good estimate.
-        T_our_gt = np.linalg.inv(est[ok[0]][0]) @ gt[ok[0]][object_id]
+        ties = _frame_ties(ok, est, gt, object_id)
+        T_our_gt = ties[_frame_of(est[ok[0]])]
+        row["provisional_ok"] = sum(1 for s in ok if _frame_of(est[s]) == "provisional")
+        if len(ties) == 2:  # how far the published frame moved when the first real model came
+            jump = np.linalg.inv(ties["provisional"]) @ ties["model"]
+            row["frame_jump_mm"] = float(np.linalg.norm(jump[:3, 3]) * 1e3)
         gt_model = None
         if models is not None and object_id in infos:
             from unpose_core.eval.bench import load_gt_model  # noqa: PLC0415
@@ -76,13 +93,16 @@ def score_objects(gt: dict[int, dict[int, np.ndarray]], objects: dict[int, dict[
             row["symmetry"] = _symmetry_name(infos[object_id])
         elif object_id in clouds and len(clouds[object_id]):
             cloud = clouds[object_id]
-            T_gt_our = np.linalg.inv(T_our_gt)
+            T_gt_our = np.linalg.inv(ties.get("model", T_our_gt))  # the cloud is the real model's
             points = cloud @ T_gt_our[:3, :3].T + T_gt_our[:3, 3]
             row["model_points"] = f"reconstruction ({len(points)})"
         else:
             continue
-        errors = [_frame_errors(est[s][0] @ T_our_gt if s in ok else None, gt[s][object_id], points, gt_model)
-                  for s in gt_stamps[gt_stamps.index(ok[0]) + 1:]]
+        tie_stamps = {min(s for s in ok if _frame_of(est[s]) == f) for f in ties}
+        ok_set = set(ok)
+        errors = [_frame_errors(est[s][0] @ ties[_frame_of(est[s])] if s in ok_set else None, gt[s][object_id],
+                                points, gt_model)
+                  for s in gt_stamps[gt_stamps.index(ok[0]):] if s not in tie_stamps]
         if errors:
             add, adds, add_s = (np.array(column) for column in zip(*errors, strict=True))
             row.update(add_auc=metrics.auc(add), adds_auc=metrics.auc(adds),
@@ -90,6 +110,20 @@ def score_objects(gt: dict[int, dict[int, np.ndarray]], objects: dict[int, dict[
             if gt_model is not None:
                 row.update(add_s_auc=metrics.auc(add_s), add_s_median_mm=float(np.median(add_s) * 1e3))
     return out
+
+
+def _frame_of(estimate: tuple[Any, ...]) -> str:
+    """Which object frame an estimate is in: the provisional model's (version 0) or the real model's."""
+    return "provisional" if len(estimate) > 2 and estimate[2] == 0 else "model"
+
+
+def _frame_ties(ok: list[int], est: dict[int, Any], gt: dict[int, dict[int, np.ndarray]],
+                object_id: int) -> dict[str, np.ndarray]:
+    """``T_our_gt`` per object frame, from the first good estimate in that frame."""
+    ties: dict[str, np.ndarray] = {}
+    for s in ok:
+        ties.setdefault(_frame_of(est[s]), np.linalg.inv(est[s][0]) @ gt[s][object_id])
+    return ties
 
 
 def _frame_errors(T_est: np.ndarray | None, T_gt: np.ndarray, points: np.ndarray,
