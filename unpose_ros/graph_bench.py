@@ -75,6 +75,7 @@ def graph_parameters(cfg: UnposeMethodConfig, *, tf_mode: str) -> dict[str, Any]
     session = plain(asdict(cfg.session))
     session["identity"]["stable_frames"] = 1  # the protocol's first reference is the frame that initialises
     return {"session": session, "stats_period_s": 0.3, "inputs": {"reliable": True}, "min_mask_px": 100,
+            "prior_retries": 0,  # the protocol's first reference is fixed, as in process: no later view instead
             "world_frame": WORLD if tf_mode != "none" else "", "tf_camera_poses": tf_mode,
             "relocalization_period_s": 0.0, "relocalization_wait_s": 20.0, "estimation": "tracking",
             "registration": "inline",  # every frame's answer is scored: none may be deferred

@@ -103,7 +103,7 @@ class PriorStage:
             t_align = alignment.seconds
             if not alignment.ok:
                 reason = f"prior not used: {alignment.reason}"
-                log.warning("%s; the model starts from the observation alone", reason)
+                log.warning("%s (without a prior view the model starts from the observation alone)", reason)
         if T_object_camera is None:
             T_object_camera = (invert(alignment.T_input_object) if alignment is not None and alignment.ok
                                else default_object_frame(points))

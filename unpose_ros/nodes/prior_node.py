@@ -39,6 +39,7 @@ if TYPE_CHECKING:
 
     from unpose_core.interfaces import RgbdFrame
     from unpose_core.io.sync import SyncGroup
+    from unpose_core.prior.alignment import AlignmentResult
 
 
 class PriorNode(UnposeNode):
@@ -52,6 +53,8 @@ class PriorNode(UnposeNode):
         self.objects.discard(0)
         self.min_mask_px = self.param("min_mask_px", 1500, "smallest mask (pixels) worth initializing from")
         self.retry_s = self.param("retry_period_s", 1.0, "after a failed initialization, wait this long")
+        self.prior_retries = self.param("prior_retries", 2, "views tried again, retry_period_s apart, when the "
+                                        "prior cannot be aligned to one, before a model starts from the view alone")
         self.camera_frame = self.param("camera_frame", "", "override of the images' frame_id")
         try:
             self.stage = PriorStage(self.config)
@@ -65,6 +68,7 @@ class PriorNode(UnposeNode):
         # Which ids get a model: seen stably, not a duplicate of a modelled object (pipeline/identity.py).
         self.gate = IdentityGate(replace(self.config.identity, min_pixels=self.min_mask_px))
         self._next_try: dict[int, float] = {}
+        self._prior_rejections: dict[int, int] = {}
         self._status: dict[int, str] = {}
         self.gate_lock = threading.Lock()
         self._last_stamp_ns = 0
@@ -95,6 +99,7 @@ class PriorNode(UnposeNode):
         for object_id in report.evicted:
             self._status.pop(object_id, None)
             self._next_try.pop(object_id, None)
+            self._prior_rejections.pop(object_id, None)
             self.stats.inc("objects.evicted")
         return [i for i in report.ready if self._wanted(i)]
 
@@ -149,6 +154,8 @@ class PriorNode(UnposeNode):
                                 f"object {object_id}: cannot initialize at {frame.stamp_ns} ns: {reason}")
             self._status[object_id] = "failed"
             return
+        if self._retry_prior(object_id, init.alignment, frame.stamp_ns, reason):
+            return
         views = [messages.keyframe_to_msg(kf, object_id=object_id, keyframe_id=k + 1, stamp_ns=frame.stamp_ns,
                                           frame_id=camera_frame) for k, kf in enumerate(init.virtual)]
         self.publish(self.keyframe_pub, messages.keyframe_to_msg(
@@ -163,6 +170,27 @@ class PriorNode(UnposeNode):
         self.get_logger().info(f"object {object_id}: initialized at {frame.stamp_ns} ns with {len(views)} prior "
                                f"views in {time.perf_counter() - t0:.2f} s{'; ' + reason if reason else ''}")
 
+
+    def _retry_prior(self, object_id: int, alignment: AlignmentResult | None, stamp_ns: int, reason: str) -> bool:
+        """True when a view the prior could not be aligned to is set aside for a later one.
+
+        A view the prior's shape does not fit (the demo's mug, half hidden behind the box until 3.6 s:
+        ICP fitness 0.53-0.58 against 0.60-0.82 a second later) would start a model of that view alone,
+        which loses the object as soon as the camera shows another side.
+        """
+        if alignment is None or alignment.ok:
+            return False
+        tries = self._prior_rejections.get(object_id, 0)
+        if tries >= self.prior_retries:
+            self.stats.inc("objects.prior_not_used")
+            return False
+        self._prior_rejections[object_id] = tries + 1
+        self._next_try[object_id] = time.monotonic() + self.retry_s
+        self._status[object_id] = "prior_rejected"
+        self.stats.inc("objects.prior_retry")
+        self.get_logger().info(f"object {object_id}: {reason} at {stamp_ns} ns; trying a later view "
+                               f"({tries + 1} of {self.prior_retries})")
+        return True
 
     def snapshot(self) -> dict[str, Any]:
         """Stats plus the newest stamp handled and each object's initialization status."""

@@ -59,6 +59,7 @@
     # prior_node
     min_mask_px: 1500            # smallest mask (pixels) worth initializing from (a tiny first view makes a poor model)
     retry_period_s: 1.0          # after a failed initialization
+    prior_retries: 2             # a view the prior cannot be aligned to waits for a later one, this many times
     # prior_node and tracking_node
     objects: [0]                 # object ids to handle; [0] = every id in the labels
     camera_frame: ""             # "" = the images' frame_id
