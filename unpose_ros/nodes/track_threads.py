@@ -1,9 +1,11 @@
 """The tracking node's threads beside its frame worker, so that no frame waits for slow work.
 
 - A pool tracks a frame's objects in parallel (the ICP kernels release the GIL).
-- One thread runs what takes 0.1-0.3 s and would stall the stream: global registrations (the frame
-  meanwhile answers RELOCALIZING, the next frame tracks from the answer) and the provisional models
-  of new objects (their closest-point tables). With ``registration: inline`` both run in the frame.
+- Background threads run what takes 0.1-0.3 s and would stall the stream: global registrations (the
+  frame meanwhile answers RELOCALIZING, the next frame tracks from the answer) and the provisional
+  models of new objects (their closest-point tables). With ``registration: inline`` both run in the
+  frame. Two by default: when the camera jumps, every object is lost at once, and one thread made
+  the third wait for two registrations (demo, 6 runs each: 1627 against 1497 object-frames OK, median).
 """
 
 from __future__ import annotations
@@ -31,11 +33,16 @@ T = TypeVar("T")
 class TrackThreads:
     """Object pool and background thread of one tracking node."""
 
-    def __init__(self, node: UnposeNode, tracks: ObjectTracks, *, threads: int, background: bool) -> None:
-        """``threads`` > 1: objects in parallel; ``background``: registrations and provisional models off the frame."""
+    def __init__(self, node: UnposeNode, tracks: ObjectTracks, *, threads: int, background: bool,
+                 background_threads: int = 2) -> None:
+        """``threads`` > 1: objects in parallel; ``background``: slow work off the frame, on ``background_threads``.
+
+        Each background registration holds only its own object's lock.
+        """
         self.node, self.tracks = node, tracks
         self._pool = ThreadPoolExecutor(threads, thread_name_prefix="unpose_track") if threads > 1 else None
-        self._background = ThreadPoolExecutor(1, thread_name_prefix="unpose_register") if background else None
+        self._background = (ThreadPoolExecutor(max(1, background_threads), thread_name_prefix="unpose_register")
+                            if background else None)
         self._lock = threading.Lock()
         self._provisional_pending: set[int] = set()
 

@@ -138,7 +138,10 @@ class TrackingNode(UnposeNode):
         if registration not in ("background", "inline"):
             msg = f"registration must be background or inline, not {registration!r}"
             raise ValueError(msg)
-        self.threads = TrackThreads(self, self.tracks, threads=max(1, threads), background=registration == "background")
+        registration_threads = self.param("registration_threads", 2, "background registrations that run at once "
+                                          "(each for its own object; a camera jump loses every object together)")
+        self.threads = TrackThreads(self, self.tracks, threads=max(1, threads), background=registration == "background",
+                                    background_threads=registration_threads)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
         """``estimation`` may change while running (a benchmark switches to per-frame for its test frames)."""

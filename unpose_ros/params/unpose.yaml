@@ -80,6 +80,7 @@
     relocalization_period_s: 1.0
     registration: background     # background | inline: a frame needing a global registration answers RELOCALIZING while it runs
     tracking_threads: 2          # objects of a frame tracked in parallel (1 = one after the other)
+    registration_threads: 2      # background registrations at once, one object each (a camera jump loses them all)
     provisional_tracking: true   # track a new object's first-view surface (model_version 0) until its first model comes
     # segmenter_node (`unpose launch --segmenter tabletop`; unpose_core/segmentation/config.py has every field)
     segmenter:
