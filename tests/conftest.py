@@ -12,6 +12,8 @@ import pytest
 if TYPE_CHECKING:
     from collections.abc import Iterator
 
+    from rclpy.context import Context
+
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = ROOT / "bags" / "lmo_scene2"
 SHARED_DATA = Path(os.environ.get("UNPOSE_SHARED_DATA", ROOT.parent / "shared" / "data"))
@@ -25,6 +27,18 @@ def ros_env(monkeypatch: pytest.MonkeyPatch) -> dict[str, str]:
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     return dict(os.environ)
+
+
+@pytest.fixture
+def context(ros_env: dict[str, str]) -> Iterator[Context]:
+    """An rclpy context of the test's own, on its ROS domain, for nodes created in the test process."""
+    import rclpy  # noqa: PLC0415 (the core's tests run without ROS)
+    from rclpy.context import Context  # noqa: PLC0415
+
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
 
 
 @pytest.fixture

@@ -6,8 +6,6 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
-import rclpy
-from rclpy.context import Context
 from rclpy.parameter import Parameter
 
 from unpose_core.interfaces import CameraIntrinsics
@@ -18,20 +16,13 @@ from unpose_ros.nodes.base import UnposeNode
 from unpose_ros.nodes.frames import FrameInput, decode_frame, image_size
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+
+    from rclpy.context import Context
 
     from unpose_core.io.sync import SyncGroup
 
 INTR = CameraIntrinsics(16, 12, 20.0, 20.0, 7.5, 5.5)
 SEC = 1_000_000_000
-
-
-@pytest.fixture
-def context(ros_env: dict[str, str]) -> Iterator[Context]:
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
 
 
 @pytest.mark.parametrize(("fx", "fy", "cx", "cy", "size", "why"), [

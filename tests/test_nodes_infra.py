@@ -11,7 +11,6 @@ import pytest
 import rclpy
 import yaml
 from conftest import ROOT
-from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from unpose_msgs.msg import GaussianField as GaussianFieldMsg
@@ -28,16 +27,9 @@ from unpose_ros.nodes.model_store import ModelMeta, ModelStore
 from unpose_ros.nodes.runner import NODES, node_class
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
     from pathlib import Path
 
-
-@pytest.fixture
-def context(ros_env: dict[str, str]) -> Iterator[Context]:
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+    from rclpy.context import Context
 
 
 def test_latest_only_worker_drops_the_oldest_pending_item_and_counts_it(context: Context) -> None:

@@ -8,24 +8,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
-import rclpy
 import torch
-from rclpy.context import Context
 from test_gaussians_mapping import keyframe
 
 from unpose_core.gaussians import MappingConfig
 from unpose_ros.nodes.base import UnposeNode
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
-
-
-@pytest.fixture
-def context(ros_env: dict[str, str]) -> Iterator[Context]:
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+    from rclpy.context import Context
 
 
 @pytest.mark.usefixtures("single_torch_thread")

@@ -6,8 +6,6 @@ import threading
 from typing import TYPE_CHECKING
 
 import pytest
-import rclpy
-from rclpy.context import Context
 from test_realtime_tracking import frame, mesh_record, pose
 
 from unpose_core.pipeline.config import SessionConfig
@@ -19,18 +17,10 @@ from unpose_ros.nodes.object_tracks import ObjectTrack, ObjectTracks
 from unpose_ros.nodes.track_threads import TrackThreads
 
 if TYPE_CHECKING:
-    from collections.abc import Iterator
+    from rclpy.context import Context
 
     from unpose_core.interfaces import RgbdFrame
     from unpose_core.pipeline.records import TrackOutcome
-
-
-@pytest.fixture
-def context(ros_env: dict[str, str]) -> Iterator[Context]:
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
 
 
 def lost_track() -> ObjectTrack:
