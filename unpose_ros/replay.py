@@ -117,8 +117,8 @@ class Replay(Node):
         self.frame_topics = [t for t in topics.FrameTopics().resolve(bag.topics).as_tuple() if t in bag.topics]
         self.pubs = {t: self.create_publisher(message_class(bag.topics[t][0]), t, reliable_qos(10))
                      for t in self.frame_topics}
-        self.objects: dict[int, dict[int, tuple[np.ndarray, int, int]]] = {}  # pose, state, model_version
-        """stamp -> object id -> (T_camera_object, tracking state)."""
+        self.objects: dict[int, dict[int, tuple[np.ndarray, int, int]]] = {}
+        """stamp -> object id -> (T_camera_object, tracking state, model version); -1 while initialising."""
         self.arrival: dict[int, float] = {}
         self.published_at: dict[int, float] = {}
         self.fields: dict[int, int] = {}

@@ -77,7 +77,9 @@ def score_objects(gt: dict[int, dict[int, np.ndarray]], objects: dict[int, dict[
         if not ok:
             continue
         row["last_position"] = [float(v) for v in est[ok[-1]][0][:3, 3]]
-        ties = _frame_ties(ok, est, gt, object_id)
+        first = _frame_ties(ok, est, gt, object_id)
+        ties = {frame: T for frame, (_, T) in first.items()}
+        tie_stamps = {s for s, _ in first.values()}  # not scored: each is exact by construction
         T_our_gt = ties[_frame_of(est[ok[0]])]
         row["provisional_ok"] = sum(1 for s in ok if _frame_of(est[s]) == "provisional")
         if len(ties) == 2:  # how far the published frame moved when the first real model came
@@ -98,7 +100,6 @@ def score_objects(gt: dict[int, dict[int, np.ndarray]], objects: dict[int, dict[
             row["model_points"] = f"reconstruction ({len(points)})"
         else:
             continue
-        tie_stamps = {min(s for s in ok if _frame_of(est[s]) == f) for f in ties}
         ok_set = set(ok)
         errors = [_frame_errors(est[s][0] @ ties[_frame_of(est[s])] if s in ok_set else None, gt[s][object_id],
                                 points, gt_model)
@@ -113,16 +114,20 @@ def score_objects(gt: dict[int, dict[int, np.ndarray]], objects: dict[int, dict[
 
 
 def _frame_of(estimate: tuple[Any, ...]) -> str:
-    """Which object frame an estimate is in: the provisional model's (version 0) or the real model's."""
-    return "provisional" if len(estimate) > 2 and estimate[2] == 0 else "model"
+    """Which object frame an estimate is in: the provisional model's or the real model's."""
+    from unpose_core.pipeline.provisional import PROVISIONAL_VERSION  # noqa: PLC0415 (torch: only when scoring)
+
+    return "provisional" if len(estimate) > 2 and estimate[2] == PROVISIONAL_VERSION else "model"
 
 
 def _frame_ties(ok: list[int], est: dict[int, Any], gt: dict[int, dict[int, np.ndarray]],
-                object_id: int) -> dict[str, np.ndarray]:
-    """``T_our_gt`` per object frame, from the first good estimate in that frame."""
-    ties: dict[str, np.ndarray] = {}
+                object_id: int) -> dict[str, tuple[int, np.ndarray]]:
+    """Object frame -> (stamp, ``T_our_gt``) of the first good estimate in that frame."""
+    ties: dict[str, tuple[int, np.ndarray]] = {}
     for s in ok:
-        ties.setdefault(_frame_of(est[s]), np.linalg.inv(est[s][0]) @ gt[s][object_id])
+        frame = _frame_of(est[s])
+        if frame not in ties:
+            ties[frame] = (s, np.linalg.inv(est[s][0]) @ gt[s][object_id])
     return ties
 
 

@@ -170,7 +170,6 @@ class PriorNode(UnposeNode):
         self.get_logger().info(f"object {object_id}: initialized at {frame.stamp_ns} ns with {len(views)} prior "
                                f"views in {time.perf_counter() - t0:.2f} s{'; ' + reason if reason else ''}")
 
-
     def _retry_prior(self, object_id: int, alignment: AlignmentResult | None, stamp_ns: int, reason: str) -> bool:
         """True when a view the prior could not be aligned to is set aside for a later one.
 

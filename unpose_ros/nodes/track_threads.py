@@ -31,7 +31,7 @@ T = TypeVar("T")
 
 
 class TrackThreads:
-    """Object pool and background thread of one tracking node."""
+    """Object pool and background threads of one tracking node."""
 
     def __init__(self, node: UnposeNode, tracks: ObjectTracks, *, threads: int, background: bool,
                  background_threads: int = 2) -> None:
