@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import sys
+import time
 from itertools import islice
 from typing import TYPE_CHECKING
 
@@ -24,6 +25,7 @@ MUG = 14
 # bags/ycb_table's mug: at frame 100 (3.3 s) it is still half behind the box and the embedded prior's
 # alignment fails (ICP fitness 0.54 < 0.6); at frame 130 it fits (0.71).
 REJECTED_FRAME, FITTING_FRAME = 100, 130
+RETRY_S = 0.1
 
 
 @pytest.fixture
@@ -42,7 +44,7 @@ def test_a_view_the_prior_cannot_be_aligned_to_waits_for_a_later_one(ros_env: di
     views = probe.watch("unpose/prior_views", PriorViews, LATCHED)
     proc = start_node(["prior"], ros_env, log, ["-p", "stats_period_s:=0.3", "-p", "inputs.reliable:=true",
                                                 "-p", f"objects:=[{MUG}]", "-p", "session.identity.stable_frames:=1",
-                                                "-p", "retry_period_s:=0.1", "-p", f"prior_retries:={retries}"])
+                                                "-p", f"retry_period_s:={RETRY_S}", "-p", f"prior_retries:={retries}"])
 
     def show(index: int) -> None:
         stamp = frames[index].stamp_ns
@@ -56,6 +58,7 @@ def test_a_view_the_prior_cannot_be_aligned_to_waits_for_a_later_one(ros_env: di
         if retries:
             assert probe.counter("unpose_prior", "objects.prior_retry") == 1
             assert probe.counter("unpose_prior", "objects.initialized") == 0 and not views
+            time.sleep(3 * RETRY_S)  # the object is set aside for retry_period_s: a frame before that is ignored
             show(FITTING_FRAME)
         assert probe.spin_until(lambda: len(views) == 1, 30)
     finally:
