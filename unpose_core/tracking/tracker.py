@@ -74,7 +74,8 @@ class TrackerConfig:
     provisional model gets its object back without a registration."""
     second_chance_icp: bool = True
     """After a failed check, registration's longer ICP from the same prediction before a registration
-    (:meth:`Tracker._second_chance`): the demo's mug needed 11 registrations in 300 frames instead of 34."""
+    (:meth:`Tracker._second_chance`): a registration's few ms instead of 0.2-0.5 s where it lands (the
+    demo's mug, a model without its prior, 300 frames in lockstep: 52 registrations instead of 60)."""
     velocity_damping: float = 0.7
     """Share of the last inter-frame motion the prediction repeats (1 = constant velocity)."""
     seed: int = 0
@@ -204,9 +205,18 @@ class Tracker:
         that step alone, for a few ms instead of a 0.2-0.5 s registration.
         """
         T = self.registrar.icp.refine_many(obs.points, np.asarray(pred, np.float64)[None]).T_camera_object[0]
+        return self._accept_at_registration_bar(obs, T, pred, t0)
+
+    def _accept_at_registration_bar(self, obs: ObjectObservation, T: FloatArray, T_start: FloatArray,
+                                    t0: float) -> TrackResult | None:
+        """``T`` accepted at registration's score bar and healthy, within ``guess_cone_deg`` of ``T_start``; else None.
+
+        ICP that turned far from where it started found another fit: an object back 40 deg away
+        converged 90 deg off yet passed the health check.
+        """
         score, inliers, disc = self.health(obs, T)
         if (score < self.cfg.min_registration_score or not self._healthy(inliers, disc)
-                or rotation_angle_deg(T[:3, :3], pred[:3, :3]) > self.cfg.guess_cone_deg):
+                or rotation_angle_deg(T[:3, :3], T_start[:3, :3]) > self.cfg.guess_cone_deg):
             return None
         return self._accept(T, score, inliers, disc, registered=False, t0=t0)
 
@@ -221,14 +231,9 @@ class Tracker:
         T_last = T
         for refiner in self.refiners:
             T = refiner.refine(frame, np.asarray(mask, bool), obs, T)
-        score, inliers, disc = self.health(obs, T)
-        # It stands in for a registration, so registration's bar; and ICP that turned far from the last
-        # pose found another fit (an object back 40 deg away converged 90 deg off yet passed the health check).
-        if (score < self.cfg.min_registration_score or not self._healthy(inliers, disc)
-                or rotation_angle_deg(T[:3, :3], T_last[:3, :3]) > self.cfg.guess_cone_deg):
-            return None
-        result = self._accept(T, score, inliers, disc, registered=False, t0=t0)
-        self._T_prev = None  # no velocity across the gap
+        result = self._accept_at_registration_bar(obs, T, T_last, t0)  # it stands in for a registration
+        if result is not None:
+            self._T_prev = None  # no velocity across the gap
         return result
 
     def _guided(self, obs: ObjectObservation, guess: FloatArray, t0: float) -> TrackResult | None:
