@@ -6,9 +6,14 @@ they bend the model and the pose. Every stage takes its mask through :func:`robu
 (prior, tracking and the keyframes tracking proposes, hence mapping), so both wirings see the same:
 1. drop flying pixels: depth jumps to a 4-neighbour larger than ``jump_m + jump_fraction * z``;
 2. erode the mask's edge by ``erode_px`` (kept when that leaves too little of a thin object);
-3. keep the largest connected piece and the pieces near it in depth (occluders are other pieces:
-   step 1 cut them off at the depth discontinuity);
-4. keep a depth band around the piece's median depth, as deep as the object is wide.
+3. keep the largest connected piece and the pieces whose depth range meets the kept ones' within a
+   gap scaled by the object's width (occluders and background are other pieces, cut off by step 1 at
+   their discontinuity; a self-occluded part of the object, such as a drill's handle behind its body,
+   is a piece too, but its depths continue the object's);
+4. keep a depth band around the kept pieces' median depth, as deep as the object is wide.
+The object's width is the diagonal of the mask's bounding box at its median depth: an object's depth
+extent is about its width (the area's square root was half of it on elongated objects, and the band and
+the piece rule built on it cut away up to half of a clean drill mask).
 The share rejected is reported, so a node can count it.
 """
 
@@ -40,10 +45,12 @@ class MaskCleaningConfig:
     jump_fraction: float = 0.02
     min_piece_share: float = 0.1
     """Pieces smaller than this share of the largest are dropped."""
-    piece_depth_m: float = 0.05
-    """Pieces whose median depth is this much farther from the largest piece's are other objects."""
+    piece_gap_scale: float = 0.3
+    """A piece whose depth range is farther than this x the object's width from the kept pieces' range is
+    another object (clean synthetic masks: self-occluded parts 2-5 cm off at widths 0.17-0.24 m)."""
+    piece_gap_min_m: float = 0.02
     band_scale: float = 1.0
-    """Depth band half-width = this x the object's lateral size (from the mask), at least ``band_min_m``."""
+    """Depth band half-width = this x the object's width (from the mask), at least ``band_min_m``."""
     band_min_m: float = 0.03
     min_kept_share: float = 0.3
     """When cleaning would keep less than this share of the valid pixels, the mask is kept as given."""
@@ -79,6 +86,31 @@ def _discontinuities(depth: Float32Array, cfg: MaskCleaningConfig) -> npt.NDArra
     return out
 
 
+def _width_m(mask: npt.NDArray[np.bool_], z: float, fx: float) -> float:
+    """The diagonal of the mask's bounding box at depth ``z``, in metres."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    return float(np.hypot(rows[-1] - rows[0] + 1, cols[-1] - cols[0] + 1)) * z / max(fx, 1e-6)
+
+
+def _pieces_of_the_object(d: Float32Array, labels: npt.NDArray[np.integer], sizes: npt.NDArray[np.integer],
+                          fx: float, cfg: MaskCleaningConfig) -> npt.NDArray[np.bool_]:
+    """Step 3: the largest piece, then, largest first, each piece whose depth range meets the kept range."""
+    order = np.argsort(-sizes)
+    biggest = 1 + int(order[0])
+    kept: npt.NDArray[np.bool_] = labels == biggest
+    lo, hi = (float(v) for v in np.percentile(d[kept], [1, 99]))
+    gap = max(cfg.piece_gap_min_m, cfg.piece_gap_scale * _width_m(labels > 0, float(np.median(d[kept])), fx))
+    for k in 1 + order[1:]:
+        if sizes[k - 1] < cfg.min_piece_share * sizes[biggest - 1]:
+            break
+        piece = labels == k
+        a, b = (float(v) for v in np.percentile(d[piece], [1, 99]))
+        if a - hi <= gap and lo - b <= gap:  # the ranges meet within the gap
+            kept |= piece
+            lo, hi = min(lo, a), max(hi, b)
+    return kept
+
+
 def robust_mask(depth: Float32Array, mask: npt.NDArray[np.generic], fx: float,
                 cfg: MaskCleaningConfig | None = None) -> CleanMask:
     """Steps 1-4 of the module docstring on the mask's bounding box; ``fx`` in pixels (the band's scale).
@@ -103,16 +135,9 @@ def robust_mask(depth: Float32Array, mask: npt.NDArray[np.generic], fx: float,
             keep = eroded
     n, labels, stats, _ = cv2.connectedComponentsWithStats(keep.astype(np.uint8), connectivity=8)  # 3
     if n > 1:
-        sizes = stats[1:, cv2.CC_STAT_AREA]
-        biggest = 1 + int(np.argmax(sizes))
-        z0 = float(np.median(d[labels == biggest]))
-        kept_label = np.zeros(n, bool)
-        for k in range(1, n):
-            kept_label[k] = k == biggest or (sizes[k - 1] >= cfg.min_piece_share * sizes[biggest - 1]
-                                             and abs(float(np.median(d[labels == k])) - z0) <= cfg.piece_depth_m)
-        keep = kept_label[labels]
-        size_m = np.sqrt(float(keep.sum())) * z0 / max(fx, 1e-6)  # 4
-        band = max(cfg.band_min_m, cfg.band_scale * size_m)
+        keep = _pieces_of_the_object(d, np.asarray(labels), np.asarray(stats[1:, cv2.CC_STAT_AREA], np.int64), fx, cfg)
+        z0 = float(np.median(d[keep]))
+        band = max(cfg.band_min_m, cfg.band_scale * _width_m(keep, z0, fx))  # 4
         keep &= np.abs(d - z0) <= band
     kept = int(keep.sum())
     if kept < cfg.min_kept_share * valid:
