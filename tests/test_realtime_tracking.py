@@ -98,6 +98,11 @@ def test_a_provisional_model_tracks_from_the_first_view_and_hands_the_pose_to_th
     assert stage.tracker is not None and stage.tracker.T_camera_object is not None
     t_mm, r_deg = errors(stage.tracker.T_camera_object, pose(8))
     assert t_mm < 5.0 and r_deg < 3.0
+    # The views remembered against the first view's surface are moved into the real model's frame with it.
+    assert len(stage.tracker.views) >= 1
+    for remembered in stage.tracker.views.views:
+        t_mm, r_deg = min((errors(remembered.T_camera_object, pose(k)) for k in tracked), key=lambda e: e[0])
+        assert t_mm < 5.0 and r_deg < 3.0
     f9, m9 = frame(9)
     result = stage.track(f9, m9).result
     assert result.state == TrackingState.OK and not result.registered and result.T_camera_object is not None

@@ -166,6 +166,11 @@ class TrackingStage:
             tracked = self.tracker.T_camera_object if self.tracker.state == TrackingState.OK else None
             carried = (None if tracked is None or first_view is None
                        else carried_pose(tracked, self.provisional, self._provisional_poses, first_view))
+            views = self.tracker.views  # remembered in the provisional model's frame: moved into the real one
+            if carried is None or tracked is None:
+                views.clear()
+            else:
+                views.reframe(invert(tracked) @ carried)
             self.reset(carried)
             self.provisional, self._provisional_poses = None, {}
         self.model, self.version, self._tree = obj_model, record.version, cKDTree(obj_model.points)
@@ -301,7 +306,7 @@ class TrackingStage:
         mask = self.clean(frame, mask)
         last = tracker.T_camera_object
         try:
-            result = tracker.register(frame, mask, guesses=() if last is None else (last,))
+            result = tracker.register(frame, mask, guesses=() if last is None else (last,), recall=True)
         except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
             tracker.state = TrackingState.LOST
             result = TrackResult(last, TrackingState.LOST, 0.0, 0.0, float("inf"),

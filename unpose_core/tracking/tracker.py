@@ -25,6 +25,7 @@ from unpose_core.tracking.refine import IcpRefiner, PoseRefiner, RenderRefineCon
 from unpose_core.tracking.registration import Registrar, RegistrationConfig
 from unpose_core.tracking.scoring import score_poses
 from unpose_core.tracking.types import ObjectModel, TrackingState, TrackResult
+from unpose_core.tracking.view_memory import ViewMemory
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -76,6 +77,16 @@ class TrackerConfig:
     """After a failed check, registration's longer ICP from the same prediction before a registration
     (:meth:`Tracker._second_chance`): a registration's few ms instead of 0.2-0.5 s where it lands (the
     demo's mug, a model without its prior, 300 frames in lockstep: 52 registrations instead of 60)."""
+    recall_views: int = 12
+    """Distinct healthy views remembered (:mod:`unpose_core.tracking.view_memory`) and tried with ICP before
+    a registration (0 = never): the camera back at a view it tracked before."""
+    recall_distinct_deg: float = 20.0
+    """Views closer than this in rotation ..."""
+    recall_distinct_m: float = 0.05
+    """... and this in translation count as one."""
+    recall_cone_deg: float = 30.0
+    """ICP from a remembered view may turn this far (views are 20 deg apart, so the camera's view is often 10-20
+    deg from the nearest; a demo bag's start is 14 deg from the first view its second pass remembered)."""
     velocity_damping: float = 0.7
     """Share of the last inter-frame motion the prediction repeats (1 = constant velocity)."""
     seed: int = 0
@@ -107,6 +118,9 @@ class Tracker:
         self._last_points: FloatArray | None = None
         self._last_healthy: tuple[FloatArray, int] | None = None
         """The last accepted pose and its frame number (for :attr:`TrackerConfig.retrack_frames`)."""
+        self.views = ViewMemory(cfg.recall_views, cfg.recall_distinct_deg, cfg.recall_distinct_m)
+        self.recalls = 0
+        """Losses ended by a remembered view instead of a registration."""
         self.set_model(model, gaussian_field)
 
     def set_model(self, model: ObjectModel, gaussian_field: GaussianField | None = None) -> None:
@@ -122,9 +136,14 @@ class Tracker:
             self.refiners.append(RenderRefiner(gaussian_field, self.cfg.render_refine))
 
     def reset(self, T_camera_object: FloatArray | None = None) -> None:
-        """Forget the motion; with a pose (e.g. from relocalization) continue tracking from it."""
+        """Forget the motion; with a pose (e.g. from relocalization) continue tracking from it.
+
+        Without a pose tracking starts from nothing: the remembered views go too.
+        """
         self._T_prev = None
         self._last_healthy = None
+        if T_camera_object is None:
+            self.views.clear()
         self.T_camera_object = None if T_camera_object is None else np.asarray(T_camera_object, np.float64)
         self.state = TrackingState.UNINITIALIZED if T_camera_object is None else TrackingState.OK
 
@@ -195,7 +214,22 @@ class Tracker:
             self._T_prev = None
             return TrackResult(self.T_camera_object, TrackingState.RELOCALIZING, 0.0, 0.0, float("inf"),
                                seconds=time.perf_counter() - t0, reason="registration deferred")
-        return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0)
+        return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0, recall=True)
+
+    def _recall(self, obs: ObjectObservation, t0: float) -> TrackResult | None:
+        """Registration's ICP from every remembered view at once; the best at registration's bar, else None."""
+        starts = self.views.candidates(obs.points.mean(axis=0))
+        if not len(starts):
+            return None
+        fit = self.registrar.icp.refine_many(obs.points, starts).T_camera_object
+        ranked = score_poses(self.model, fit, obs, fine=True, cfg=self.cfg.registration.scoring)
+        for i in np.argsort(-ranked.ranking)[:2]:  # the runner-up too: the best may have turned out of its cone
+            result = self._accept_at_registration_bar(obs, fit[i], starts[i], t0, self.cfg.recall_cone_deg)
+            if result is not None:
+                self._T_prev = None  # no velocity across the gap
+                self.recalls += 1
+                return result
+        return None
 
     def _second_chance(self, obs: ObjectObservation, pred: FloatArray, t0: float) -> TrackResult | None:
         """After a failed check: registration's longer ICP from the prediction, at registration's bar.
@@ -208,15 +242,16 @@ class Tracker:
         return self._accept_at_registration_bar(obs, T, pred, t0)
 
     def _accept_at_registration_bar(self, obs: ObjectObservation, T: FloatArray, T_start: FloatArray,
-                                    t0: float) -> TrackResult | None:
-        """``T`` accepted at registration's score bar and healthy, within ``guess_cone_deg`` of ``T_start``; else None.
+                                    t0: float, cone_deg: float | None = None) -> TrackResult | None:
+        """``T`` accepted at registration's score bar and healthy, within ``cone_deg`` of ``T_start``; else None.
 
-        ICP that turned far from where it started found another fit: an object back 40 deg away
-        converged 90 deg off yet passed the health check.
+        ``cone_deg`` defaults to ``guess_cone_deg``. ICP that turned far from where it started found another
+        fit: an object back 40 deg away converged 90 deg off yet passed the health check.
         """
+        cone = self.cfg.guess_cone_deg if cone_deg is None else cone_deg
         score, inliers, disc = self.health(obs, T)
         if (score < self.cfg.min_registration_score or not self._healthy(inliers, disc)
-                or rotation_angle_deg(T[:3, :3], T_start[:3, :3]) > self.cfg.guess_cone_deg):
+                or rotation_angle_deg(T[:3, :3], T_start[:3, :3]) > cone):
             return None
         return self._accept(T, score, inliers, disc, registered=False, t0=t0)
 
@@ -258,18 +293,23 @@ class Tracker:
         return None
 
     def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic],
-                 guesses: Sequence[FloatArray] = ()) -> TrackResult:
+                 guesses: Sequence[FloatArray] = (), *, recall: bool = False) -> TrackResult:
         """Global registration regardless of the state (first frame, or a forced relocalization).
 
         ``guesses`` join the hypotheses (a deferred registration passes the last tracked pose).
+        ``recall``: try the remembered views first (a deferred registration while tracking; never in
+        per-frame estimation, which must use the model alone).
         """
         t0 = time.perf_counter()
         obs = observe(frame, mask, min_pixels=self.cfg.min_pixels, max_points=self.cfg.max_observed_points,
                       seed=self.cfg.seed)
         self._last_points = obs.points
-        return self._register(obs, [np.asarray(g, np.float64) for g in guesses], t0)
+        return self._register(obs, [np.asarray(g, np.float64) for g in guesses], t0, recall=recall)
 
-    def _register(self, obs: ObjectObservation, guesses: list[FloatArray], t0: float) -> TrackResult:
+    def _register(self, obs: ObjectObservation, guesses: list[FloatArray], t0: float, *, recall: bool) -> TrackResult:
+        recalled = self._recall(obs, t0) if recall else None
+        if recalled is not None:
+            return recalled
         self.registrations += 1
         self.state = TrackingState.RELOCALIZING if self.state != TrackingState.UNINITIALIZED else self.state
         reg = self.registrar.register(obs, guesses)
@@ -294,6 +334,8 @@ class Tracker:
         self.state = TrackingState.OK
         self._last_healthy = (T, self.frames)
         pts = self._last_points
+        if pts is not None and len(pts):
+            self.views.remember(T, pts.mean(axis=0))
         cov = None if pts is None else self.icp.covariance(pts[:: max(1, len(pts) // 1000)], T)
         return TrackResult(T, TrackingState.OK, score, inliers, disc, registered=registered,
                            seconds=time.perf_counter() - t0, covariance=cov)

@@ -381,6 +381,8 @@ class TrackingNode(UnposeNode):
     def _relocated(self, track: ObjectTrack, frame: RgbdFrame, outcome: TrackOutcome) -> None:
         """A background registration's answer (the next frame tracks from it); a lost one asks the backend."""
         self.stats.inc(f"relocalization.background_{outcome.result.state.name.lower()}")
+        if outcome.result.state == TrackingState.OK and not outcome.result.registered:
+            self.stats.inc("relocalization.recalled")  # a remembered view, no global registration
         self._request(track, frame, outcome.request)
 
     def _request(self, track: ObjectTrack, frame: RgbdFrame, request: RelocalizationRequest | None) -> bool:
