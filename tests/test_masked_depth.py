@@ -53,19 +53,21 @@ def test_a_clean_mask_keeps_nearly_everything_and_disabled_keeps_all() -> None:
     assert (off.mask == (mask & (depth > 0))).all()
 
 
-def _plane(shape: tuple[int, int]) -> np.ndarray:
-    return np.zeros(shape, np.float32)
+def _slanted_body() -> tuple[np.ndarray, np.ndarray]:
+    """Depth (200 x 220, nothing else measured) of a body 0.60-0.66 m deep from left to right, and its mask."""
+    depth = np.zeros((200, 220), np.float32)
+    body = np.zeros(depth.shape, bool)
+    body[40:100, 50:170] = True
+    cols = np.arange(depth.shape[1], dtype=np.float32)
+    depth[40:100, 50:170] = (0.60 + 0.06 * (cols[50:170] - 50) / 120)[None, :]
+    return depth, body
 
 
 def test_a_self_occluded_part_behind_a_depth_jump_stays_with_the_object() -> None:
     # A drill-like object: a slanted body and, below it, the handle 3-4 cm behind the body's edge: a depth
     # jump cuts the mask in two, but the handle's depths continue the body's (the piece rule of median
     # depths 5 cm apart threw the handle away, a third of a clean drill mask).
-    depth = _plane((200, 220))
-    body = np.zeros(depth.shape, bool)
-    body[40:100, 50:170] = True
-    cols = np.arange(depth.shape[1], dtype=np.float32)
-    depth[40:100, 50:170] = (0.60 + 0.06 * (cols[50:170] - 50) / 120)[None, :]
+    depth, body = _slanted_body()
     handle = np.zeros(depth.shape, bool)
     handle[100:160, 120:150] = True
     depth[100:160, 120:150] = (0.69 + 0.03 * np.arange(60, dtype=np.float32) / 60)[:, None]
@@ -76,7 +78,7 @@ def test_a_self_occluded_part_behind_a_depth_jump_stays_with_the_object() -> Non
 
 def test_an_object_long_in_depth_keeps_both_ends() -> None:
     # A bottle lying along the viewing direction: 25 cm deep, 20 px tall, no depth jump anywhere.
-    depth = _plane((120, 300))
+    depth = np.zeros((120, 300), np.float32)
     mask = np.zeros(depth.shape, bool)
     mask[50:70, 50:250] = True
     depth[50:70, 50:250] = np.linspace(0.50, 0.75, 200, dtype=np.float32)[None, :]
@@ -86,11 +88,7 @@ def test_an_object_long_in_depth_keeps_both_ends() -> None:
 
 def test_an_occluder_a_hand_width_in_front_is_still_another_object() -> None:
     # The same drill-like body with a block 8 cm in front of its near edge inside the mask.
-    depth = _plane((200, 220))
-    body = np.zeros(depth.shape, bool)
-    body[40:100, 50:170] = True
-    cols = np.arange(depth.shape[1], dtype=np.float32)
-    depth[40:100, 50:170] = (0.60 + 0.06 * (cols[50:170] - 50) / 120)[None, :]
+    depth, body = _slanted_body()
     block = np.zeros(depth.shape, bool)
     block[100:150, 40:100] = True
     depth[block] = 0.52
