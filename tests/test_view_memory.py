@@ -78,11 +78,18 @@ def test_the_camera_back_at_its_first_view_is_recalled_without_a_registration(me
 
 
 def test_per_frame_registration_and_a_fresh_start_use_no_remembered_view(mesh, model) -> None:
-    tracker = TrackerConfig().setup(model)
+    tracker = replace(TrackerConfig(), guided=None).setup(model)  # a bad guess goes straight to registration
     T0 = random_pose(5)
     _scan(tracker, mesh, T0)
     frame, mask = view(mesh, T0)
     r = tracker.register(frame, mask)  # per-frame estimation: the model alone
+    assert r.registered
+    assert tracker.recalls == 0
+    # With an independent guess (odometry, TF) a loss goes to registration, whose answer the backend's
+    # verification compares with the guess; a recalled pose would skip that veto.
+    far = T0.copy()
+    far[:3, 3] += [0.1, 0.0, 0.0]  # 10 cm off: farther than ICP reaches
+    r = tracker.track(frame, mask, guess=far)
     assert r.registered
     assert tracker.recalls == 0
     tracker.reset()  # tracking starts from nothing

@@ -214,7 +214,10 @@ class Tracker:
             self._T_prev = None
             return TrackResult(self.T_camera_object, TrackingState.RELOCALIZING, 0.0, 0.0, float("inf"),
                                seconds=time.perf_counter() - t0, reason="registration deferred")
-        return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0, recall=True)
+        # With an independent guess (odometry, TF) the guess, not an old view, says where to look, and a
+        # registration far from it is vetoed before fusion; a recalled pose would pass as tracked.
+        return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0,
+                              recall=guess is None)
 
     def _recall(self, obs: ObjectObservation, t0: float) -> TrackResult | None:
         """Registration's ICP from every remembered view at once; the best at registration's bar, else None."""
