@@ -17,6 +17,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from unpose_core.geometry.pointcloud import rotation_angle_deg
+
 if TYPE_CHECKING:
     from unpose_core.interfaces import FloatArray
 
@@ -31,9 +33,8 @@ class RememberedView:
 
 
 def _same_view(a: FloatArray, b: FloatArray, max_deg: float, max_m: float) -> bool:
-    cos = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1.0) / 2.0
-    angle = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
-    return angle < max_deg and float(np.linalg.norm(a[:3, 3] - b[:3, 3])) < max_m
+    return (rotation_angle_deg(a[:3, :3], b[:3, :3]) < max_deg
+            and float(np.linalg.norm(a[:3, 3] - b[:3, 3])) < max_m)
 
 
 class ViewMemory:
