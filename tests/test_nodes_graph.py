@@ -41,14 +41,25 @@ def probe(ros_env: dict[str, str]) -> Probe:
     p.close()
 
 
-def _niceness_by_node(launch_log: str) -> dict[str, int]:
-    """Each child's niceness, from the launcher's "started a, b (pids 1, 2)" line and /proc."""
+def _pids_by_node(launch_log: str) -> dict[str, str]:
+    """Each child's pid, from the launcher's "started a, b (pids 1, 2)" line."""
     line = next(ln for ln in launch_log.splitlines() if "unpose launch: started" in ln)
     names = line.split("started ", 1)[1].split(" (pids")[0].split(", ")
     pids = line.split("(pids ", 1)[1].rstrip(")").split(", ")
+    return dict(zip(names, pids, strict=True))
+
+
+def _niceness_by_node(launch_log: str) -> dict[str, int]:
+    """Each child's niceness, from /proc."""
     # /proc/<pid>/stat: field 19 is the niceness (after the command in parentheses).
     return {n: int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16])
-            for n, pid in zip(names, pids, strict=True)}
+            for n, pid in _pids_by_node(launch_log).items()}
+
+
+def _autogroup_niceness_by_node(launch_log: str) -> dict[str, int]:
+    """Each child's scheduler autogroup niceness ("/autogroup-12 nice 10"); empty without autogroups."""
+    files = {n: Path(f"/proc/{pid}/autogroup") for n, pid in _pids_by_node(launch_log).items()}
+    return {n: int(f.read_text().split()[-1]) for n, f in files.items() if f.exists()}
 
 
 def _tracked_versions(arrays: list[ObjectArray]) -> set[int]:
@@ -104,6 +115,9 @@ def test_launcher_runs_the_graph_on_the_sample_bag_and_forwards_sigint(ros_env: 
         assert probe.spin_until(lambda: str(OBJECT) in probe.stats.get("unpose_tracking", {}).get("objects", {}), 30)
         # The model builders run at a lower CPU priority than tracking (--background-nice 10).
         assert _niceness_by_node(log.read_text()) == {"prior": 10, "mapping": 10, "tracking": 0, "backend": 10}
+        # Each node leads its own session; under autogroup scheduling the groups' niceness is what counts.
+        groups = _autogroup_niceness_by_node(log.read_text())
+        assert groups in ({}, {"prior": 10, "mapping": 10, "tracking": 0, "backend": 10})
         for frame in frames[1:]:
             probe.publish_frame(frame)
             probe.spin_until(lambda s=frame.stamp_ns: any(cv.stamp_to_ns(o.header.stamp) == s for o in objects), 30)

@@ -8,7 +8,9 @@ after ``--grace`` seconds are killed. With ``--respawn`` a node that dies is sta
 
 The nodes that build and refine models (prior, mapping, backend) run at a lower CPU priority
 (``--background-nice``, default 10): on a 2-core robot computer their seconds-long work otherwise
-takes the cores the tracking node needs every 33 ms. They still get every idle cycle.
+takes the cores the tracking node needs every 33 ms. They still get every idle cycle. Each child leads
+its own session, so under autogroup scheduling the niceness is set on its group too
+(:func:`set_autogroup_nice`).
 """
 
 from __future__ import annotations
@@ -32,6 +34,24 @@ if TYPE_CHECKING:
 
 DEFAULT_PARAMS = Path(__file__).resolve().parent / "params" / "unpose.yaml"
 BACKGROUND_NODES = frozenset({"prior", "mapping", "backend"})
+
+
+def set_autogroup_nice(pid: int, nice: int) -> bool:
+    """Give the scheduler autogroup of ``pid`` the niceness ``nice`` (Linux); False where there is none.
+
+    Each child starts its own session, and with autogroup scheduling (``kernel.sched_autogroup_enabled``,
+    on in most desktop and many robot kernels) each session is a group that shares the CPU equally with
+    the others: a process's own niceness then only ranks it within its group. Measured here: the three
+    background nodes at nice 10 and tracking at 0 each got half a core of the two. Raising a group's
+    niceness needs no privilege.
+    """
+    if nice <= 0:
+        return False
+    try:
+        Path(f"/proc/{pid}/autogroup").write_text(f"{nice}\n")
+    except OSError:  # no autogroup scheduling, not Linux, or the child already gone
+        return False
+    return True
 """Nodes whose work can wait: model building and refinement, not the per-frame path."""
 DEFAULT_MODEL_DIR = Path(os.environ.get("XDG_DATA_HOME", Path.home() / ".local" / "share")) / "unpose" / "models"
 
@@ -119,6 +139,8 @@ class Launcher:
             log = (self.config.log_dir / f"{name}.log").open("ab")
         proc = subprocess.Popen(argv, env=self.env, stdout=log, stderr=subprocess.STDOUT if log else None,  # noqa: S603
                                 start_new_session=True)
+        if name in BACKGROUND_NODES and not self.config.composed:
+            set_autogroup_nice(proc.pid, self.config.background_nice)
         existing = next((c for c in self.children if c.name == name), None)
         if existing is None:
             self.children.append(Child(name, argv, proc, log))
