@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from test_tracking import pose_error, random_pose, view
 
 from unpose_core.tracking import ObjectModel, TrackerConfig, TrackingState
+from unpose_core.tracking.observation import observe
 from unpose_core.tracking.view_memory import ViewMemory
 
 pytestmark = pytest.mark.usefixtures("single_torch_thread")
@@ -119,3 +120,38 @@ def test_reframing_moves_every_view_into_the_new_object_frame() -> None:
     D = _turn((0, 0, 90.0), (0.02, 0.0, 0.0))  # T_old_new
     memory.reframe(D)
     assert np.allclose(memory.views[0].T_camera_object, T @ D)
+
+
+def test_a_fit_that_turned_onto_another_remembered_view_is_recalled(mesh, model) -> None:
+    # After a camera jump back to its first view, ICP from the last view before the jump can turn onto the
+    # first view's pose while the first view's own start misses; that fit lies at a remembered view.
+    T0 = random_pose(5)
+    frame, mask = view(mesh, T0)
+    centroid = observe(frame, mask, min_pixels=50).points.mean(axis=0)
+    seen_here = _turn((0, 0, 0), (0.15, 0.0, 0.0)) @ T0  # this view, remembered 15 cm off: ICP from it misses
+    turned = T0 @ _turn((45.0, 0, 0), (0, 0, 0))  # 45 deg round: ICP from it lands on T0
+    tracker = TrackerConfig().setup(model)
+    tracker.views.remember(seen_here, centroid)
+    tracker.views.remember(turned, centroid)
+    r = tracker.register(frame, mask, recall=True)
+    assert tracker.recalls == 1
+    assert tracker.registrations == 0
+    dt, dr = pose_error(r.T_camera_object, T0)
+    assert dt < 2.0
+    assert dr < 2.0
+
+    # The same fit with no remembered view near it turned out of the cone: another solution, not a recall.
+    alone = TrackerConfig().setup(model)
+    alone.views.remember(turned, centroid)
+    alone.register(frame, mask, recall=True)
+    assert alone.recalls == 0
+    assert alone.registrations == 1
+
+
+def test_nearest_gives_each_pose_the_closest_remembered_rotation() -> None:
+    memory = ViewMemory(capacity=4, distinct_deg=20.0, distinct_m=0.05)
+    for deg in (0.0, 40.0, 90.0):
+        memory.remember(_turn((0, 0, deg), (0, 0, 0.5)), np.zeros(3))
+    turn, index = memory.nearest(np.stack([_turn((0, 0, 85.0), (0.3, 0, 0)), _turn((0, 0, 15.0), (0, 0, 0))]))
+    assert np.allclose(turn, [5.0, 15.0])
+    assert list(index) == [2, 0]

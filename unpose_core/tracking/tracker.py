@@ -85,8 +85,9 @@ class TrackerConfig:
     recall_distinct_m: float = 0.05
     """... and this in translation count as one."""
     recall_cone_deg: float = 30.0
-    """ICP from a remembered view may turn this far (views are 20 deg apart, so the camera's view is often 10-20
-    deg from the nearest; a demo bag's start is 14 deg from the first view its second pass remembered)."""
+    """A recalled fit may lie this far from the nearest remembered view, whichever view it started from (views
+    are 20 deg apart, so the camera's view is often 10-20 deg from the nearest; a demo bag's start is 14 deg
+    from the first view its second pass remembered)."""
     velocity_damping: float = 0.7
     """Share of the last inter-frame motion the prediction repeats (1 = constant velocity)."""
     seed: int = 0
@@ -226,8 +227,14 @@ class Tracker:
             return None
         fit = self.registrar.icp.refine_many(obs.points, starts).T_camera_object
         ranked = score_poses(self.model, fit, obs, fine=True, cfg=self.cfg.registration.scoring)
-        for i in np.argsort(-ranked.ranking)[:2]:  # the runner-up too: the best may have turned out of its cone
-            result = self._accept_at_registration_bar(obs, fit[i], starts[i], t0, self.cfg.recall_cone_deg)
+        # A fit counts when it lands near any remembered view, not only the one it started from: after a
+        # camera jump back to the first view, ICP from the last view turned 70 deg onto the first view's
+        # pose, and that fit, ranked best, was refused while the first view's own fit ranked lower.
+        turn, nearest = self.views.nearest(fit)
+        order = [i for i in np.argsort(-ranked.ranking) if turn[i] <= self.cfg.recall_cone_deg]
+        for i in order[:2]:  # the runner-up too: the best may fail the bar
+            start = self.views.views[nearest[i]].T_camera_object
+            result = self._accept_at_registration_bar(obs, fit[i], start, t0, self.cfg.recall_cone_deg)
             if result is not None:
                 self._T_prev = None  # no velocity across the gap
                 self.recalls += 1

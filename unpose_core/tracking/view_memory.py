@@ -20,6 +20,8 @@ import numpy as np
 from unpose_core.geometry.pointcloud import rotation_angle_deg
 
 if TYPE_CHECKING:
+    import numpy.typing as npt
+
     from unpose_core.interfaces import FloatArray
 
 
@@ -71,6 +73,14 @@ class ViewMemory:
         shifted = T.copy()
         shifted[:, :3, 3] += np.asarray(centroid, np.float64)[None] - np.stack([v.centroid for v in self.views])
         return np.concatenate([T, shifted])
+
+    def nearest(self, T_camera_object: FloatArray) -> tuple[FloatArray, npt.NDArray[np.intp]]:
+        """For (N, 4, 4) poses: the rotation to the nearest remembered view (degrees) and that view's index."""
+        R = np.stack([v.T_camera_object[:3, :3] for v in self.views])
+        cos = (np.einsum("nji,kji->nk", np.asarray(T_camera_object)[:, :3, :3], R) - 1.0) / 2.0
+        deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        index = np.argmin(deg, axis=1)
+        return deg[np.arange(len(deg)), index], index
 
     def reframe(self, T_old_new: FloatArray) -> None:
         """Express every view in a new object frame (``T_camera_new = T_camera_old @ T_old_new``)."""
