@@ -97,4 +97,26 @@ def test_a_guess_icp_can_refine_costs_no_guided_fit_and_only_one_it_cannot_is_fi
         assert pose_error(result.T_camera_object, T)[0] < 3.0
     assert not fits
     tracker.track(frame, mask, guess=drifted(T, (0.05, 0.03, 0.04), 3.0))  # 7 cm off: ICP is not healthy
-    assert len(fits) == 1
+    assert len(fits) == 2  # one fit from the cloud's centroid, one from the guess's translation
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_a_fit_from_the_guess_translation_places_a_half_hidden_view_the_centroid_start_misses(
+        mesh: TexturedMesh, model: ObjectModel, seed: int) -> None:  # noqa: F811
+    """Half the object hidden: the seen half's centroid is far from the model's camera-facing centroid.
+
+    The same happens to a young model whose guessed hidden side faces a new camera (LM-O ape references
+    placed 25-27 mm off from guesses 10-15 mm off); the tracker fits from both starts, the better score wins.
+    """
+    T_true = random_pose(seed)
+    frame, mask = view(mesh, T_true)
+    columns = np.nonzero(mask.any(axis=0))[0]
+    half = mask.copy()
+    half[:, : (columns.min() + columns.max()) // 2] = False  # an occluder over the left half
+    obs = observe(frame, half, max_points=3000)
+    guess = drifted(T_true, (0.008, -0.005, 0.006), 2.0, seed=seed)
+    icp = ModelIcp(model)
+    assert pose_error(fit_near_guess(icp, obs.points, guess), T_true)[0] > 30.0  # the centroid start
+    t_mm, r_deg = pose_error(fit_near_guess(icp, obs.points, guess, from_cloud=False), T_true)
+    assert t_mm < 3.0
+    assert r_deg < 1.0

@@ -6,7 +6,10 @@ slid 5-170 deg away from a guess that was 1-5 deg off), while its position is wo
 drifted by a few degrees moves an object one metre away by centimetres). So:
 
 1. translation: the model's camera-facing points, at the guess's rotation, put on the observed
-   cloud's centroid (as global registration places each hypothesis);
+   cloud's centroid (as global registration places each hypothesis), or the guess's own translation
+   (``from_cloud=False``). The tracker fits from both and keeps the better score: where the camera
+   sees a side the young model only guessed, or part of the object is hidden, the two centroids
+   differ by centimetres (LM-O ape references placed 25-27 mm off from guesses 10-15 mm off);
 2. Gauss-Newton point-to-plane ICP with a Gaussian prior on the rotation, centred on the guess
    (``rotation_sigma_deg``; 0 keeps the rotation fixed and fits the translation only).
 """
@@ -54,8 +57,11 @@ def _initial_translation(icp: ModelIcp, points: FloatArray, R: FloatArray) -> Fl
 
 
 def fit_near_guess(icp: ModelIcp, points_camera: FloatArray, guess: FloatArray,
-                   cfg: GuidedFitConfig | None = None) -> FloatArray:
-    """``T_camera_object`` fitted to the observed points (camera frame) with the guess's rotation as prior."""
+                   cfg: GuidedFitConfig | None = None, *, from_cloud: bool = True) -> FloatArray:
+    """``T_camera_object`` fitted to the observed points (camera frame) with the guess's rotation as prior.
+
+    ``from_cloud=False`` starts from the guess's own translation instead of step 1's.
+    """
     cfg = cfg or GuidedFitConfig()
     Q = np.asarray(points_camera, np.float64)
     if cfg.max_points and len(Q) > cfg.max_points:
@@ -66,7 +72,7 @@ def fit_near_guess(icp: ModelIcp, points_camera: FloatArray, guess: FloatArray,
     if len(Q) < 6:
         T[:3, 3] = np.asarray(guess, np.float64)[:3, 3]
         return T
-    T[:3, 3] = _initial_translation(icp, Q, R_guess)
+    T[:3, 3] = _initial_translation(icp, Q, R_guess) if from_cloud else np.asarray(guess, np.float64)[:3, 3]
     free_rotation = cfg.rotation_sigma_deg > 0
     prior_info = 1.0 / np.deg2rad(cfg.rotation_sigma_deg) ** 2 if free_rotation else 0.0
     model_pts, model_nrm = icp.model.points, icp.model.normals

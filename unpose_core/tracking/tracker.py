@@ -62,6 +62,8 @@ class TrackerConfig:
     guided: GuidedFitConfig | None = field(default_factory=GuidedFitConfig)
     """An independent guess (odometry, forward kinematics) that ICP cannot refine to a healthy pose is fitted
     with its rotation as a prior (:mod:`unpose_core.tracking.guided`) before global registration; None = not."""
+    guided_from_both: bool = True
+    """The guided fit also starts from the guess's own translation, the better score wins."""
     guess_cone_deg: float = 10.0
     """ICP from an independent guess that turns it more than this is not accepted (the guided fit is next):
     on a box seen 50 deg round it slid 90 deg onto a geometrically equivalent face."""
@@ -296,11 +298,14 @@ class Tracker:
     def _guided_fit(self, obs: ObjectObservation, guess: FloatArray,
                     cfg: GuidedFitConfig) -> tuple[FloatArray, float, float, float] | None:
         """(pose, score, inliers, discrepancy) of the fit near ``guess`` when healthy enough, else None."""
-        T = fit_near_guess(self.icp, obs.points, guess, cfg)
-        score, inliers, disc = self.health(obs, T)
-        if inliers >= self.cfg.min_guided_inlier_ratio and self._healthy(1.0, disc):
-            return T, score, inliers, disc
-        return None
+        best = None
+        for from_cloud in (True, False) if self.cfg.guided_from_both else (True,):
+            T = fit_near_guess(self.icp, obs.points, guess, cfg, from_cloud=from_cloud)
+            score, inliers, disc = self.health(obs, T)
+            if (inliers >= self.cfg.min_guided_inlier_ratio and self._healthy(1.0, disc)
+                    and (best is None or score > best[1])):
+                best = (T, score, inliers, disc)
+        return best
 
     def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic],
                  guesses: Sequence[FloatArray] = (), *, recall: bool = False) -> TrackResult:
