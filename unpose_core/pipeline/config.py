@@ -89,6 +89,9 @@ class SessionConfig:
     """Pose graph over the keyframes (prior views fixed) and relocalization from keyframe matches;
     False = the paper's "without bundle adjustment" ablation."""
     backend: BackendConfig = field(default_factory=BackendConfig)
+    feature_hypotheses: bool = True
+    """Per-frame registration also tries the pose that keyframe feature matches give (the backend's
+    relocalization: retrieval, SIFT, RANSAC over 3D-3D matches), scored with the icosphere hypotheses."""
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     """Candidate keyframes are checked against the model before fusion."""
     observation: MaskCleaningConfig = field(default_factory=MaskCleaningConfig)

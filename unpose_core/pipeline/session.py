@@ -266,7 +266,14 @@ class ObjectSession:
         if not self.tracking.ready:
             msg = "initialize() must run before register()"
             raise SessionError(msg)
-        return self.tracking.register(frame, mask)
+        guesses = []
+        if self.cfg.feature_hypotheses and np.asarray(mask).any():
+            # The keyframes' features are part of the model: their matches give a pose hypothesis that the
+            # icosphere's may miss (a view whose shape is ambiguous but whose texture is not).
+            answer = self.backend.relocalize(self.tracking.request(frame, mask))
+            if answer is not None:
+                guesses.append(answer.T_camera_object)
+        return self.tracking.register(frame, mask, guesses)
 
     def measured_share(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray) -> float:
         """Share of the observed surface on measured model points (the keyframe policy's cue)."""

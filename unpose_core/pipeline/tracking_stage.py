@@ -40,7 +40,7 @@ from unpose_core.tracking.observation import clean_depth
 from unpose_core.tracking.symmetry import Symmetry, closest_equivalent, detect_symmetry
 
 if TYPE_CHECKING:
-    from collections.abc import Mapping
+    from collections.abc import Mapping, Sequence
 
     import numpy.typing as npt
 
@@ -326,13 +326,17 @@ class TrackingStage:
         result = TrackResult(T, TrackingState.OK, 1.0, 1.0, 0.0)
         return self._outcome(frame, mask, result, T, None, force_keyframe)
 
-    def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> TrackResult:
-        """Step 3: the pose from the model alone; the tracker's state is cleared before and after."""
+    def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic],
+                 guesses: Sequence[FloatArray] = ()) -> TrackResult:
+        """Step 3: the pose from the model alone; the tracker's state is cleared before and after.
+
+        ``guesses`` (poses from the model's keyframes, e.g. feature matches) compete with the hypotheses.
+        """
         tracker = self._require()
         mask = self.clean(frame, mask)
         tracker.reset()
         try:
-            result = tracker.register(frame, mask)
+            result = tracker.register(frame, mask, guesses)
         except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
             result = TrackResult(None, TrackingState.LOST, 0.0, 0.0, float("inf"), reason=str(err))
         tracker.reset()
@@ -379,6 +383,11 @@ class TrackingStage:
                                       T_object_camera_guess=None if guess is None else invert(guess),
                                       reason="requested" if force else decision.reason)
         return TrackOutcome(result, candidate=candidate, measured_share=share)
+
+    def request(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> RelocalizationRequest:
+        """A relocalization request for ``frame`` (its cleaned mask), as a lost track makes one."""
+        return self._request(frame, self.clean(frame, mask), TrackResult(None, TrackingState.LOST, 0.0, 0.0,
+                                                                          float("inf")))
 
     def _request(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], result: TrackResult) -> RelocalizationRequest:
         T = result.T_camera_object if result.T_camera_object is not None else np.eye(4)
