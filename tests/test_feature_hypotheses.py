@@ -40,8 +40,7 @@ def test_feature_hypotheses_find_the_poses_a_coarse_icosphere_misses() -> None:
     # 12 viewpoints, one in-plane rotation: the camera rolled about its axis lies between the hypotheses,
     # and the box's shape alone fits it turned 90 or 180 deg. Its texture matches the first keyframe.
     coarse = RegistrationConfig(icosphere_subdivisions=0, in_plane=1)
-    cfg = SessionConfig(init_iterations=20, keyframe_iterations=8)
-    assert cfg.feature_hypotheses
+    cfg = SessionConfig(init_iterations=20, keyframe_iterations=8, feature_hypotheses=True)
     session = replace(cfg, tracker=replace(cfg.tracker, registration=coarse)).setup()
     T0 = orbit_keyframes(MESH, 4, elevation_deg=(35.0, 35.0))[0].T_object_camera
     frame, mask = _frame(T0)

@@ -89,9 +89,11 @@ class SessionConfig:
     """Pose graph over the keyframes (prior views fixed) and relocalization from keyframe matches;
     False = the paper's "without bundle adjustment" ablation."""
     backend: BackendConfig = field(default_factory=BackendConfig)
-    feature_hypotheses: bool = True
-    """Per-frame registration also tries the pose that keyframe feature matches give (the backend's
-    relocalization: retrieval, SIFT, RANSAC over 3D-3D matches), scored with the icosphere hypotheses."""
+    feature_hypotheses: bool = False
+    """Per-frame registration (:meth:`ObjectSession.register`) also tries the pose that keyframe feature
+    matches give (the backend's relocalization: retrieval, SIFT, RANSAC over 3D-3D matches), scored with
+    the icosphere hypotheses. Off: on LM-O it changed no score (objects 1 10 11, N = 8 and 16) and cost
+    time, and the node graph's per-frame mode (the backend in another node) does not wire it."""
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     """Candidate keyframes are checked against the model before fusion."""
     observation: MaskCleaningConfig = field(default_factory=MaskCleaningConfig)
