@@ -97,7 +97,7 @@ def test_a_guess_icp_can_refine_costs_no_guided_fit_and_only_one_it_cannot_is_fi
         assert pose_error(result.T_camera_object, T)[0] < 3.0
     assert not fits
     tracker.track(frame, mask, guess=drifted(T, (0.05, 0.03, 0.04), 3.0))  # 7 cm off: ICP is not healthy
-    assert len(fits) == 2  # one fit from the cloud's centroid, one from the guess's translation
+    assert len(fits) == 1
 
 
 @pytest.mark.parametrize("seed", [3, 4])
@@ -106,7 +106,7 @@ def test_a_fit_from_the_guess_translation_places_a_half_hidden_view_the_centroid
     """Half the object hidden: the seen half's centroid is far from the model's camera-facing centroid.
 
     The same happens to a young model whose guessed hidden side faces a new camera (LM-O ape references
-    placed 25-27 mm off from guesses 10-15 mm off); the tracker fits from both starts, the better score wins.
+    placed 25-27 mm off from guesses 10-15 mm off); with guided_from_both the tracker fits from both starts.
     """
     T_true = random_pose(seed)
     frame, mask = view(mesh, T_true)

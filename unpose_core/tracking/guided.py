@@ -7,9 +7,10 @@ drifted by a few degrees moves an object one metre away by centimetres). So:
 
 1. translation: the model's camera-facing points, at the guess's rotation, put on the observed
    cloud's centroid (as global registration places each hypothesis), or the guess's own translation
-   (``from_cloud=False``). The tracker fits from both and keeps the better score: where the camera
-   sees a side the young model only guessed, or part of the object is hidden, the two centroids
-   differ by centimetres (LM-O ape references placed 25-27 mm off from guesses 10-15 mm off);
+   (``from_cloud=False``). With ``TrackerConfig.guided_from_both`` the tracker fits from both and
+   keeps the better score: where the camera sees a side the young model only guessed, or part of the
+   object is hidden, the two centroids differ by centimetres (LM-O ape references placed 25-27 mm off
+   from guesses 10-15 mm off); it is off by default (see there);
 2. Gauss-Newton point-to-plane ICP with a Gaussian prior on the rotation, centred on the guess
    (``rotation_sigma_deg``; 0 keeps the rotation fixed and fits the translation only).
 """

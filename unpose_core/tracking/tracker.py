@@ -62,8 +62,12 @@ class TrackerConfig:
     guided: GuidedFitConfig | None = field(default_factory=GuidedFitConfig)
     """An independent guess (odometry, forward kinematics) that ICP cannot refine to a healthy pose is fitted
     with its rotation as a prior (:mod:`unpose_core.tracking.guided`) before global registration; None = not."""
-    guided_from_both: bool = True
-    """The guided fit also starts from the guess's own translation, the better score wins."""
+    guided_from_both: bool = False
+    """The guided fit also starts from the guess's own translation, the better score wins. Off: on LM-O
+    (ape, N = 16, estimated, 3 seeds) it placed seed 0's references 1-3 mm off instead of 10-27 mm
+    (ADD AUC 92.9 against 79.6) but let seed 2's late references stop 30 mm off where the guess was
+    55-85 mm off (62.2 against 92.1): a start near a far guess converged to a wrong fit that a bent
+    model scored higher."""
     guess_cone_deg: float = 10.0
     """ICP from an independent guess that turns it more than this is not accepted (the guided fit is next):
     on a box seen 50 deg round it slid 90 deg onto a geometrically equivalent face."""
