@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -98,6 +99,13 @@ def test_a_guess_icp_can_refine_costs_no_guided_fit_and_only_one_it_cannot_is_fi
     assert not fits
     tracker.track(frame, mask, guess=drifted(T, (0.05, 0.03, 0.04), 3.0))  # 7 cm off: ICP is not healthy
     assert len(fits) == 1
+
+    # guided_from_both fits from the cloud's centroid and from the guess's translation, and still places it.
+    both = replace(TrackerConfig(), guided_from_both=True).setup(model)
+    result = both.track(frame, mask, guess=drifted(T, (0.05, 0.03, 0.04), 3.0))
+    assert len(fits) == 3
+    assert result.state == TrackingState.OK and not result.registered
+    assert pose_error(result.T_camera_object, T)[0] < 5.0
 
 
 @pytest.mark.parametrize("seed", [3, 4])

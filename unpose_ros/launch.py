@@ -34,6 +34,8 @@ if TYPE_CHECKING:
 
 DEFAULT_PARAMS = Path(__file__).resolve().parent / "params" / "unpose.yaml"
 BACKGROUND_NODES = frozenset({"prior", "mapping", "backend"})
+"""Nodes whose work can wait: model building and refinement, not the per-frame path."""
+DEFAULT_MODEL_DIR = Path(os.environ.get("XDG_DATA_HOME", Path.home() / ".local" / "share")) / "unpose" / "models"
 
 
 def set_autogroup_nice(pid: int, nice: int) -> bool:
@@ -52,8 +54,6 @@ def set_autogroup_nice(pid: int, nice: int) -> bool:
     except OSError:  # no autogroup scheduling, not Linux, or the child already gone
         return False
     return True
-"""Nodes whose work can wait: model building and refinement, not the per-frame path."""
-DEFAULT_MODEL_DIR = Path(os.environ.get("XDG_DATA_HOME", Path.home() / ".local" / "share")) / "unpose" / "models"
 
 
 @dataclass(frozen=True)

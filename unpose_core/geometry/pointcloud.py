@@ -57,6 +57,13 @@ def rotation_angle_deg(R_a: FloatArray, R_b: FloatArray) -> float:
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
 
 
+def rotation_angles_deg(R_a: FloatArray, R_b: FloatArray) -> FloatArray:
+    """(N, K) angles of the rotations between (N, 3, 3) ``R_a`` and (K, 3, 3) ``R_b``, degrees."""
+    cos = (np.einsum("nji,kji->nk", np.asarray(R_a, np.float64), np.asarray(R_b, np.float64)) - 1.0) / 2.0
+    deg: FloatArray = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return deg
+
+
 def pixels_in_view(points_object: FloatArray, T_object_camera: npt.ArrayLike, intr: CameraIntrinsics,
                    near: float = 1e-3) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], FloatArray,
                                                 npt.NDArray[np.bool_]]:

@@ -360,7 +360,7 @@ class TrackingStage:
                  guess: FloatArray | None, propose: bool | None, force: bool) -> TrackOutcome:
         if result.state != TrackingState.OK or result.T_camera_object is None:
             if result.state == TrackingState.LOST and self.cfg.use_backend and np.asarray(mask).any():
-                return TrackOutcome(result, request=self._request(frame, mask, result))
+                return TrackOutcome(result, request=self._request(frame, mask, result.T_camera_object))
             return TrackOutcome(result)
         propose = self.cfg.auto_keyframes if propose is None else propose
         # At max_keyframes the backend refuses every candidate: proposing more would only load three nodes.
@@ -386,11 +386,11 @@ class TrackingStage:
 
     def request(self, frame: RgbdFrame, mask: npt.NDArray[np.generic]) -> RelocalizationRequest:
         """A relocalization request for ``frame`` (its cleaned mask), as a lost track makes one."""
-        return self._request(frame, self.clean(frame, mask), TrackResult(None, TrackingState.LOST, 0.0, 0.0,
-                                                                          float("inf")))
+        return self._request(frame, self.clean(frame, mask), None)
 
-    def _request(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], result: TrackResult) -> RelocalizationRequest:
-        T = result.T_camera_object if result.T_camera_object is not None else np.eye(4)
+    def _request(self, frame: RgbdFrame, mask: npt.NDArray[np.generic],
+                 T_camera_object: FloatArray | None) -> RelocalizationRequest:
+        T = T_camera_object if T_camera_object is not None else np.eye(4)
         kf = Keyframe(frame.color, clean_depth(frame.depth), np.asarray(mask).astype(bool), frame.intrinsics,
                       invert(T))
         return RelocalizationRequest(self.object_id, frame.stamp_ns, kf)

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from unpose_core.geometry.pointcloud import rotation_angle_deg
+from unpose_core.geometry.pointcloud import rotation_angle_deg, rotation_angles_deg
 
 if TYPE_CHECKING:
     import numpy.typing as npt
@@ -76,9 +76,8 @@ class ViewMemory:
 
     def nearest(self, T_camera_object: FloatArray) -> tuple[FloatArray, npt.NDArray[np.intp]]:
         """For (N, 4, 4) poses: the rotation to the nearest remembered view (degrees) and that view's index."""
-        R = np.stack([v.T_camera_object[:3, :3] for v in self.views])
-        cos = (np.einsum("nji,kji->nk", np.asarray(T_camera_object)[:, :3, :3], R) - 1.0) / 2.0
-        deg = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        deg = rotation_angles_deg(np.asarray(T_camera_object)[:, :3, :3],
+                                  np.stack([v.T_camera_object[:3, :3] for v in self.views]))
         index = np.argmin(deg, axis=1)
         return deg[np.arange(len(deg)), index], index
 
