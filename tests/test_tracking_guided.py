@@ -128,3 +128,19 @@ def test_a_fit_from_the_guess_translation_places_a_half_hidden_view_the_centroid
     t_mm, r_deg = pose_error(fit_near_guess(icp, obs.points, guess, from_cloud=False), T_true)
     assert t_mm < 3.0
     assert r_deg < 1.0
+
+
+def test_fit_position_moves_the_model_onto_the_view_with_the_rotation_held(mesh: TexturedMesh,  # noqa: F811
+                                                                           model: ObjectModel) -> None:  # noqa: F811
+    tracker = TrackerConfig().setup(model)
+    T_true = random_pose(7)
+    frame, mask = view(mesh, T_true)
+    start = drifted(T_true, (0.008, -0.006, 0.01), 1.5, seed=3)
+    result = tracker.fit_position(frame, mask, start)
+    assert result.state == TrackingState.OK
+    assert np.allclose(result.T_camera_object[:3, :3], start[:3, :3])  # the rotation is not refitted
+    assert pose_error(result.T_camera_object, T_true)[0] < 0.4 * pose_error(start, T_true)[0]
+    assert tracker.state == TrackingState.UNINITIALIZED  # nothing kept: it is a check, not tracking
+
+    turned = drifted(T_true, (0.0, 0.0, 0.0), 60.0, seed=3)  # no position makes a wrong rotation fit
+    assert tracker.fit_position(frame, mask, turned).state == TrackingState.LOST

@@ -3,7 +3,8 @@
 reconstruct: the first reference initialises the session (prior -> alignment -> field -> mapping);
 each later reference is fused as a keyframe at its known pose, or, in setting "estimated", at the
 pose the tracker finds for it (from the odometry's guess when there is one: refined by ICP, or, where
-that is not healthy, fitted with the guess's rotation as a prior and its position from the cloud).
+that is not healthy, fitted with the guess's rotation as a prior and its position from the cloud); in
+setting "estimated" the GT frame is then tied to where the final model places the first reference.
 estimate: per-frame, a global registration and refinement from the model alone; tracking, the session's
 tracker, frame after frame from nothing but the model (it re-registers whenever tracking fails, which
 on LM-O's sparsely sampled test images is most frames). The model is not changed by test frames.
@@ -21,11 +22,13 @@ from unpose_core.config_overrides import apply_overrides
 from unpose_core.eval.methods import PoseResult, Reconstruction
 from unpose_core.geometry.pointcloud import invert
 from unpose_core.pipeline import SessionConfig
+from unpose_core.tracking import TrackingState
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
 
     from unpose_core.eval.protocol import EstimationMode, Observation, ReferenceView
+    from unpose_core.interfaces import FloatArray
     from unpose_core.tracking import TrackResult
 
 log = logging.getLogger(__name__)
@@ -38,6 +41,8 @@ class UnposeMethodConfig:
     session: SessionConfig = SessionConfig(auto_keyframes=False)  # noqa: RUF009
     final_iterations_per_keyframe: int = 4
     """Mapping steps per keyframe after the last reference."""
+    tie_to_final_model: bool = True
+    """Tie the GT frame to the first reference as the final model places it (see ``_tie_to_final_model``)."""
     # The odometry veto of estimated references is the backend's verification (one rule for the graph and
     # the benchmark): session.verification.max_guess_deviation_m / _deg.
 
@@ -56,8 +61,9 @@ class UnposeMethod:
         """Initialise from the first reference, offer the others as keyframes, as the node graph does.
 
         The prior stage chooses the object frame (as on the robot); the first reference's ground-truth
-        pose ties it to the GT model frame once (``T_gt_ours``), and every pose and point goes out in
-        the GT frame. Known poses are mapped into our frame; unknown ones are tracked from the
+        pose ties it to the GT model frame (``T_gt_ours``; in setting "estimated" made again at the end,
+        where the final model places that view: :meth:`_tie_to_final_model`), and every pose and point
+        goes out in the GT frame. Known poses are mapped into our frame; unknown ones are tracked from the
         odometry guess. Each reference is a keyframe candidate: the backend stage verifies it
         (including the odometry veto), optimises the pose graph, and the mapping stage fuses it.
         """
@@ -91,6 +97,8 @@ class UnposeMethod:
                      else f"left out ({'not located' if verdict is None else verdict.reason})")
         if len(references) > 1:
             self.session.optimize(self.cfg.final_iterations_per_keyframe * max(len(self.session.real_keyframes), 1))
+            if self.cfg.tie_to_final_model and any(ref.T_object_camera is None for ref in references[1:]):
+                self._tie_to_final_model(first, report.T_camera_object)
         poses = {obs.im_id: first.T_object_camera}
         stamps = self.session.keyframe_stamps
         for kf_id, T_ours_c in self.session.backend.record().real.items():
@@ -98,6 +106,26 @@ class UnposeMethod:
                 poses[stamps[kf_id]] = self.T_gt_ours @ T_ours_c
         pts, cols = self.session.field.point_cloud(self.cfg.session.model_min_opacity)
         return Reconstruction(pts @ self.T_gt_ours[:3, :3].T + self.T_gt_ours[:3, 3], cols, poses)
+
+    def _tie_to_final_model(self, first: ReferenceView, T_camera_object_first: FloatArray) -> None:
+        """Tie the GT frame to where the first reference sits in the final model, not in the first one.
+
+        Views placed by the system pull the model's surfaces, and with them the frame the model is in,
+        away from the first keyframe's fixed pose: on LM-O (N = 16, estimated) every test pose was off by
+        about the same 3-15 mm and 3-6 deg (spread 1-4 mm, 1-3 deg). The first reference's given pose is
+        still the tie, made where the final model places that view: its cloud fitted to the model with
+        the rotation held (:meth:`ObjectSession.refit`; a partial view fixes the position far better
+        than the rotation). Rotation votes from the references' odometry moved the tie by 2-5 deg and
+        changed no score.
+        """
+        obs = first.observation
+        fit = self.session.refit(obs.frame, obs.mask, T_camera_object_first)
+        if fit.state != TrackingState.OK or fit.T_camera_object is None:
+            log.info("first reference not refitted (%s): frame tie kept from initialisation", fit.reason)
+            return
+        log.info("frame tie moved %.1f mm by the first view's fit", 1e3 * float(
+            np.linalg.norm(fit.T_camera_object[:3, 3] - np.asarray(T_camera_object_first)[:3, 3])))
+        self.T_gt_ours = np.asarray(first.T_object_camera) @ fit.T_camera_object
 
     def _in_gt_frame(self, result: TrackResult) -> PoseResult:
         """A pose in our object frame as the GT model frame's (see :meth:`reconstruct`)."""

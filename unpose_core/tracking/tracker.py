@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -310,6 +310,22 @@ class Tracker:
                     and (best is None or score > best[1])):
                 best = (T, score, inliers, disc)
         return best
+
+    def fit_position(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray) -> TrackResult:
+        """The model moved onto ``frame``'s cloud with ``T_camera_object``'s rotation held (no state kept).
+
+        One partial view fixes where the model is far better than how it is turned (a flat or smooth side
+        lets ICP slide by degrees), so only the position is fitted.
+        """
+        t0 = time.perf_counter()
+        obs = observe(frame, mask, min_pixels=self.cfg.min_pixels, max_points=self.cfg.max_observed_points,
+                      seed=self.cfg.seed)
+        T = fit_near_guess(self.icp, obs.points, np.asarray(T_camera_object, np.float64),
+                           replace(self.cfg.guided or GuidedFitConfig(), rotation_sigma_deg=0.0), from_cloud=False)
+        score, inliers, disc = self.health(obs, T)
+        state = TrackingState.OK if self._healthy(inliers, disc) else TrackingState.LOST
+        return TrackResult(T, state, score, inliers, disc, seconds=time.perf_counter() - t0,
+                           reason="" if state == TrackingState.OK else "position fit not healthy")
 
     def register(self, frame: RgbdFrame, mask: npt.NDArray[np.generic],
                  guesses: Sequence[FloatArray] = (), *, recall: bool = False) -> TrackResult:
