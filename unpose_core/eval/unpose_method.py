@@ -19,10 +19,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from unpose_core.config_overrides import apply_overrides
+from unpose_core.eval.frame_tie import first_view_in_model
 from unpose_core.eval.methods import PoseResult, Reconstruction
 from unpose_core.geometry.pointcloud import invert
 from unpose_core.pipeline import SessionConfig
-from unpose_core.tracking import TrackingState
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
@@ -42,7 +42,7 @@ class UnposeMethodConfig:
     final_iterations_per_keyframe: int = 4
     """Mapping steps per keyframe after the last reference."""
     tie_to_final_model: bool = True
-    """Tie the GT frame to the first reference as the final model places it (see ``_tie_to_final_model``)."""
+    """Setting "estimated": tie the GT frame to the first reference as the final model places it (``frame_tie``)."""
     # The odometry veto of estimated references is the backend's verification (one rule for the graph and
     # the benchmark): session.verification.max_guess_deviation_m / _deg.
 
@@ -108,24 +108,15 @@ class UnposeMethod:
         return Reconstruction(pts @ self.T_gt_ours[:3, :3].T + self.T_gt_ours[:3, 3], cols, poses)
 
     def _tie_to_final_model(self, first: ReferenceView, T_camera_object_first: FloatArray) -> None:
-        """Tie the GT frame to where the first reference sits in the final model, not in the first one.
-
-        Views placed by the system pull the model's surfaces, and with them the frame the model is in,
-        away from the first keyframe's fixed pose: on LM-O (N = 16, estimated) every test pose was off by
-        about the same 3-15 mm and 3-6 deg (spread 1-4 mm, 1-3 deg). The first reference's given pose is
-        still the tie, made where the final model places that view: its cloud fitted to the model with
-        the rotation held (:meth:`ObjectSession.refit`; a partial view fixes the position far better
-        than the rotation). Rotation votes from the references' odometry moved the tie by 2-5 deg and
-        changed no score.
-        """
+        """The GT frame tied again where the final model places the first reference (see ``frame_tie``)."""
         obs = first.observation
-        fit = self.session.refit(obs.frame, obs.mask, T_camera_object_first)
-        if fit.state != TrackingState.OK or fit.T_camera_object is None:
-            log.info("first reference not refitted (%s): frame tie kept from initialisation", fit.reason)
+        T = first_view_in_model(self.session.model, obs.frame, obs.mask, T_camera_object_first, self.cfg.session)
+        if T is None:
+            log.info("first reference not refitted: frame tie kept from initialisation")
             return
-        log.info("frame tie moved %.1f mm by the first view's fit", 1e3 * float(
-            np.linalg.norm(fit.T_camera_object[:3, 3] - np.asarray(T_camera_object_first)[:3, 3])))
-        self.T_gt_ours = np.asarray(first.T_object_camera) @ fit.T_camera_object
+        log.info("frame tie moved %.1f mm by the first view's fit",
+                 1e3 * float(np.linalg.norm(T[:3, 3] - np.asarray(T_camera_object_first)[:3, 3])))
+        self.T_gt_ours = np.asarray(first.T_object_camera) @ T
 
     def _in_gt_frame(self, result: TrackResult) -> PoseResult:
         """A pose in our object frame as the GT model frame's (see :meth:`reconstruct`)."""

@@ -275,13 +275,6 @@ class ObjectSession:
                 guesses.append(answer.T_camera_object)
         return self.tracking.register(frame, mask, guesses)
 
-    def refit(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray) -> TrackResult:
-        """Where a view with a known pose sits in the current model: ICP from that pose, nothing kept."""
-        if not self.tracking.ready:
-            msg = "initialize() must run before refit()"
-            raise SessionError(msg)
-        return self.tracking.refit(frame, mask, T_camera_object)
-
     def measured_share(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray) -> float:
         """Share of the observed surface on measured model points (the keyframe policy's cue)."""
         return self.tracking.measured_share(frame, mask, T_camera_object)

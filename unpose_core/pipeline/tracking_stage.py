@@ -342,15 +342,6 @@ class TrackingStage:
         tracker.reset()
         return result
 
-    def refit(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], T_camera_object: FloatArray) -> TrackResult:
-        """``T_camera_object`` with its position refitted to ``frame`` (:meth:`Tracker.fit_position`)."""
-        tracker = self._require()
-        mask = self.clean(frame, mask)
-        try:
-            return tracker.fit_position(frame, mask, T_camera_object)
-        except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
-            return TrackResult(None, TrackingState.LOST, 0.0, 0.0, float("inf"), reason=str(err))
-
     def apply_relocalization(self, answer: RelocalizationAnswer, frame: RgbdFrame, mask: npt.NDArray[np.generic],
                              failed: TrackResult) -> TrackOutcome:
         """Track the request's frame again from the backend's hint; keep the failure unless that is healthy."""
