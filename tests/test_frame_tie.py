@@ -7,6 +7,7 @@ import pytest
 import torch
 from test_eval_protocol import SMALL, coloured_box
 
+from unpose_core.eval.frame_tie import retie, tie_applies
 from unpose_core.eval.protocol import ObjectSequence, reference_views, select_references, select_test_frames
 from unpose_core.eval.unpose_method import UnposeMethod, UnposeMethodConfig
 from unpose_core.io.bop import BopScene
@@ -52,9 +53,14 @@ def test_the_tie_follows_a_model_that_moved_away_from_the_first_keyframe(sequenc
     drifted = [_estimate(method, sequence, im) for im in tests]
     assert np.median([_mm(a, b) for a, b in zip(drifted, before, strict=True)]) > 5.0
 
-    assert first.T_object_camera is not None
-    T_camera_object_first = np.linalg.inv(first.T_object_camera) @ method.T_gt_ours  # where initialisation put it
-    method._tie_to_final_model(first, T_camera_object_first)  # noqa: SLF001  (what reconstruct() runs last)
+    method.T_gt_ours = retie(method.session.model, first, method.T_gt_ours, method.cfg.session)  # reconstruct()'s last step
     tied = [_estimate(method, sequence, im) for im in tests]
     # Back where they were, but for registration's own scatter on a one-view model (one frame of 9: 5 mm).
     assert np.median([_mm(a, b) for a, b in zip(tied, before, strict=True)]) < 1.5
+
+
+def test_the_tie_applies_only_where_the_system_placed_a_reference(sequence: ObjectSequence) -> None:
+    refs = select_references(sequence, 3)
+    assert tie_applies(reference_views(sequence, refs, "estimated"))
+    assert not tie_applies(reference_views(sequence, refs, "known"))
+    assert not tie_applies(reference_views(sequence, refs[:1], "estimated"))  # the first alone is given

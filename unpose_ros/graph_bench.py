@@ -41,7 +41,7 @@ from tf2_msgs.msg import TFMessage
 from unpose_msgs.msg import KeyframePoses, ObjectArray, ObjectState
 
 from unpose_core.errors import UnposeError
-from unpose_core.eval.frame_tie import first_view_in_model
+from unpose_core.eval.frame_tie import retie, tie_applies
 from unpose_core.eval.methods import PoseResult, Reconstruction
 from unpose_core.io import topics
 from unpose_core.pipeline.records import candidate_keyframe_id
@@ -292,7 +292,7 @@ class GraphMethod:
                 applied = d.counter("tracking", "models.applied")
             d.refine_pub.publish(UInt32(data=self.cfg.final_iterations_per_keyframe))
             d.wait(lambda: d.counter("tracking", "models.applied") > applied, self.timeout, "the final pass")
-        if self.cfg.tie_to_final_model and not known and len(references) > 1:
+        if self.cfg.tie_to_final_model and tie_applies(references):
             self._tie_to_final_model(first)
         recon = self._reconstruction(references)
         d.set_estimation("per-frame")
@@ -301,17 +301,12 @@ class GraphMethod:
     def _tie_to_final_model(self, first: ReferenceView) -> None:
         """As in process (:mod:`unpose_core.eval.frame_tie`), on the completed cloud the graph published."""
         assert self.run is not None  # noqa: S101 - reconstruct() started the graph
-        assert first.T_object_camera is not None  # noqa: S101 - reconstruct() checked
         with self.run.driver.cond:
             cloud = None if self.run.driver.cloud is None else self.run.driver.cloud.copy()
         if cloud is None or len(cloud) < MIN_MODEL_POINTS:
             return
         model = ObjectModel.from_points(cloud, max_points=self.cfg.session.model_max_points)
-        T_c0_ours = np.linalg.inv(first.T_object_camera) @ self.T_gt_ours
-        obs = first.observation
-        T = first_view_in_model(model, obs.frame, obs.mask, T_c0_ours, self.cfg.session)
-        if T is not None:
-            self.T_gt_ours = first.T_object_camera @ T
+        self.T_gt_ours = retie(model, first, self.T_gt_ours, self.cfg.session)
 
     def _settled_model_tracked(self, d: GraphDriver) -> bool:
         """Mapping owes no initial steps and tracking holds its latest version (call under ``d.cond``)."""

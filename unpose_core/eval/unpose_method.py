@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from unpose_core.config_overrides import apply_overrides
-from unpose_core.eval.frame_tie import first_view_in_model
+from unpose_core.eval.frame_tie import retie, tie_applies
 from unpose_core.eval.methods import PoseResult, Reconstruction
 from unpose_core.geometry.pointcloud import invert
 from unpose_core.pipeline import SessionConfig
@@ -28,7 +28,6 @@ if TYPE_CHECKING:
     from collections.abc import Sequence
 
     from unpose_core.eval.protocol import EstimationMode, Observation, ReferenceView
-    from unpose_core.interfaces import FloatArray
     from unpose_core.tracking import TrackResult
 
 log = logging.getLogger(__name__)
@@ -62,7 +61,7 @@ class UnposeMethod:
 
         The prior stage chooses the object frame (as on the robot); the first reference's ground-truth
         pose ties it to the GT model frame (``T_gt_ours``; in setting "estimated" made again at the end,
-        where the final model places that view: :meth:`_tie_to_final_model`), and every pose and point
+        where the final model places that view: :func:`~unpose_core.eval.frame_tie.retie`), and every pose and point
         goes out in the GT frame. Known poses are mapped into our frame; unknown ones are tracked from the
         odometry guess. Each reference is a keyframe candidate: the backend stage verifies it
         (including the odometry veto), optimises the pose graph, and the mapping stage fuses it.
@@ -97,8 +96,8 @@ class UnposeMethod:
                      else f"left out ({'not located' if verdict is None else verdict.reason})")
         if len(references) > 1:
             self.session.optimize(self.cfg.final_iterations_per_keyframe * max(len(self.session.real_keyframes), 1))
-            if self.cfg.tie_to_final_model and any(ref.T_object_camera is None for ref in references[1:]):
-                self._tie_to_final_model(first, report.T_camera_object)
+            if self.cfg.tie_to_final_model and tie_applies(references):
+                self.T_gt_ours = retie(self.session.model, first, self.T_gt_ours, self.cfg.session)
         poses = {obs.im_id: first.T_object_camera}
         stamps = self.session.keyframe_stamps
         for kf_id, T_ours_c in self.session.backend.record().real.items():
@@ -106,17 +105,6 @@ class UnposeMethod:
                 poses[stamps[kf_id]] = self.T_gt_ours @ T_ours_c
         pts, cols = self.session.field.point_cloud(self.cfg.session.model_min_opacity)
         return Reconstruction(pts @ self.T_gt_ours[:3, :3].T + self.T_gt_ours[:3, 3], cols, poses)
-
-    def _tie_to_final_model(self, first: ReferenceView, T_camera_object_first: FloatArray) -> None:
-        """The GT frame tied again where the final model places the first reference (see ``frame_tie``)."""
-        obs = first.observation
-        T = first_view_in_model(self.session.model, obs.frame, obs.mask, T_camera_object_first, self.cfg.session)
-        if T is None:
-            log.info("first reference not refitted: frame tie kept from initialisation")
-            return
-        log.info("frame tie moved %.1f mm by the first view's fit",
-                 1e3 * float(np.linalg.norm(T[:3, 3] - np.asarray(T_camera_object_first)[:3, 3])))
-        self.T_gt_ours = np.asarray(first.T_object_camera) @ T
 
     def _in_gt_frame(self, result: TrackResult) -> PoseResult:
         """A pose in our object frame as the GT model frame's (see :meth:`reconstruct`)."""
