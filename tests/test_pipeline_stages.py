@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from unpose_core.backend import BackendConfig
+from unpose_core.backend.icp_edges import MODEL_NODE, IcpEdgeConfig
 from unpose_core.backend.rigid import pose_error
 from unpose_core.backend.synthetic import (
     orbit_keyframes,
@@ -147,6 +149,27 @@ def test_backend_stage_fuses_verified_candidates_and_the_graph_pulls_them_back(
     answer = stage.relocalize(RelocalizationRequest(7, 123, query))
     assert answer is not None and answer.stamp_ns == 123  # stamped with the request's frame
     assert pose_error(np.linalg.inv(answer.T_camera_object), real[4].T_object_camera)[0] < 0.01
+
+
+def test_backend_stage_with_geometric_edges_joins_each_fused_view_to_the_model_and_its_neighbours() -> None:
+    cfg = SessionConfig(backend=BackendConfig(icp=IcpEdgeConfig(enabled=True)))
+    stage = BackendStage(cfg, object_id=8)
+    real = [as_keyframe(k) for k in orbit_keyframes(MESH, 10, turns=0.5, elevation_deg=(30.0, 30.0))]
+    virtual = tuple(as_keyframe(v) for v in virtual_views(MESH))
+    stage.start(InitialKeyframes(True, "", real[0], virtual, None, np.linalg.inv(real[0].T_object_camera)))
+    stage.set_model(measured_model())
+    rng = np.random.default_rng(1)
+    fused = []
+    for i, kf in enumerate(real[1:4], start=1):
+        noisy = as_keyframe(with_pose(kf, perturb_pose(kf.T_object_camera, 0.003, 0.5, rng)))
+        c = KeyframeCandidate(8, candidate_keyframe_id(i * 10**9), i * 10**9, noisy)
+        assert stage.offer(c)[0].accepted
+        fused.append(c.keyframe_id)
+    assert stage.backend is not None
+    geometric = [e for e in stage.backend.graph.edges if e.kind == "icp"]
+    assert {e.j for e in geometric if e.i == MODEL_NODE} == set(fused)  # one model edge per fused view
+    assert any(e.i != MODEL_NODE for e in geometric)  # and ICP edges to neighbouring views
+    assert MODEL_NODE not in stage.record().poses  # the model node is the graph's, not a keyframe
 
 
 def test_backend_stage_counts_the_keyframe_limit() -> None:

@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import cv2
 import numpy as np
 
+from unpose_core.backend.icp_edges import IcpEdgeConfig
 from unpose_core.backend.rigid import pose_error
 from unpose_core.backend.synthetic import (
     SimKeyframe,
@@ -74,6 +75,12 @@ class BackendBenchConfig:
     """OpenCV threads (0 = OpenCV's default)."""
     depth_noise: bool = False
     """Kinect-like depth noise (``sim.noise.DepthNoiseModel`` defaults) on every real view."""
+    icp_edges: bool = False
+    """Geometric (ICP) edges as well as feature matches (``IcpEdgeConfig.enabled``)."""
+
+    def backend(self) -> Backend:
+        """A backend as this run configures it."""
+        return BackendConfig(icp=IcpEdgeConfig(enabled=self.icp_edges)).setup()
 
     @property
     def noise(self) -> DepthNoiseModel | None:
@@ -89,7 +96,7 @@ def _mean_errors(poses: dict[int, FloatArray], gt: dict[int, FloatArray], ids: S
 def pose_graph_run(mesh: TexturedMesh, cfg: BackendBenchConfig, seed: int, *, with_prior: bool) -> dict[str, Any]:
     """Experiment 1 on one object."""
     rng = np.random.default_rng(seed)
-    be = BackendConfig().setup()
+    be = cfg.backend()
     fixed_before = {}
     if with_prior:
         for kid in be.add_virtual_keyframes(virtual_views(mesh)):
@@ -118,7 +125,7 @@ def pose_graph_run(mesh: TexturedMesh, cfg: BackendBenchConfig, seed: int, *, wi
 def loop_run(mesh: TexturedMesh, cfg: BackendBenchConfig, seed: int) -> dict[str, Any]:
     """Experiment 2 on one object."""
     rng = np.random.default_rng(seed)
-    be = BackendConfig().setup()
+    be = cfg.backend()
     kfs = orbit_keyframes(mesh, cfg.loop_keyframes, turns=cfg.loop_turns, start_azimuth_deg=rng.uniform(0, 360),
                           noise=cfg.noise, seed=seed)
     drift = np.eye(4)
@@ -214,7 +221,7 @@ def _rings(mesh: TexturedMesh, n: int, noise: DepthNoiseModel | None) -> list[Si
 def timing_run(mesh: TexturedMesh, cfg: BackendBenchConfig, size: int, seed: int) -> dict[str, Any]:
     """Experiment 4: one backend of ``size`` keyframes, then ``timing_repeats`` new keyframes timed."""
     rng = np.random.default_rng(seed)
-    be = BackendConfig().setup()
+    be = cfg.backend()
     be.add_virtual_keyframes(virtual_views(mesh))
     for k, kf in enumerate(_rings(mesh, size, cfg.noise)):
         est = kf.T_object_camera if k == 0 else perturb_pose(kf.T_object_camera, 0.005, 1.0, rng)
@@ -232,7 +239,7 @@ def timing_run(mesh: TexturedMesh, cfg: BackendBenchConfig, size: int, seed: int
         res = be.optimize()
         t3 = time.perf_counter()
         rows.append({"decision_s": t1 - t0, "insert_s": t2 - t1, "optimize_s": t3 - t2, "total_s": t3 - t0,
-                     "edges_added": len(u.edges) + len(u.loops), "graph_edges": res.num_edges,
+                     "edges_added": len(u.edges) + len(u.loops) + len(u.icp), "graph_edges": res.num_edges,
                      "graph_residuals": res.num_residuals, "iterations": res.iterations})
     return {"keyframes": size, "virtual": 6,
             **{k: float(np.median([r[k] for r in rows])) for k in rows[0]}}
@@ -278,6 +285,7 @@ def _markdown(r: dict[str, Any]) -> str:
     pg, lc, rl = r["pose_graph"], r["loops"], r["relocalization"]
     lines = ["# Backend benchmark (synthetic textured boxes)", "",
              (f"Seeds: {r['config']['seeds']}; depth noise: {r['config']['depth_noise']}; "
+              f"ICP edges: {r['config'].get('icp_edges', False)}; "
               f"total {r['seconds']:.0f} s."), "",
              "## Pose graph (perturbed keyframes)", "",
              "| setting | before (cm / deg) | after (cm / deg) | fixed frames moved | solve (s) |",
@@ -322,12 +330,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timing-repeats", type=int, default=d.timing_repeats)
     p.add_argument("--threads", type=int, default=d.threads, help="OpenCV threads (0 = default)")
     p.add_argument("--depth-noise", action="store_true", help="Kinect-like depth noise on the real views")
+    p.add_argument("--icp-edges", action="store_true", help="geometric (ICP) pose-graph edges as well")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = BackendBenchConfig(seeds=max(1, a.seeds), perturb_m=a.perturb_cm / 100.0, perturb_deg=a.perturb_deg,
                              reloc_queries=max(1, a.reloc_queries), timing_sizes=tuple(a.timing_sizes),
                              timing_repeats=max(1, a.timing_repeats), threads=a.threads,
-                             depth_noise=a.depth_noise)
+                             depth_noise=a.depth_noise, icp_edges=a.icp_edges)
     result = run_bench(cfg)
     text = json.dumps(result, indent=2)
     if a.out is not None:

@@ -16,6 +16,11 @@ the Huber weights are frozen from the current poses and GTSAM's Levenberg-Marqua
 sparse multifrontal Cholesky) solves the weighted problem; a few rounds reach the M-estimator's fixed
 point. Keeping the weights frozen inside one solve keeps GTSAM's error and linearisation consistent.
 
+Geometric (ICP) edges carry the target's surface normals ``n_i`` (camera i) and use the
+point-to-plane residual ``r = (R_i n_i) . (T_i X_i - T_j X_j)`` instead: one scalar per match, so a
+pair of overlapping depth clouds constrains the poses without needing the matched points to be the
+same surface point (ICP's nearest neighbours are not), only on the same surface.
+
 Fixed nodes (the prior's virtual views and the first real keyframe) are constants, not variables, so
 they cannot move at all; factors to them are unary.
 """
@@ -38,7 +43,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-EdgeKind = Literal["odometry", "loop", "prior", "manual"]
+EdgeKind = Literal["odometry", "loop", "prior", "manual", "icp"]
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,23 @@ class Edge:
     T_i_j: FloatArray
     """(4, 4) relative transform the matches were verified with (``X_i = T_i_j X_j``)."""
     kind: EdgeKind = "odometry"
+    normals_i: FloatArray | None = None
+    """(M, 3) unit surface normals at ``X_i`` (camera i): the edge's residuals are point-to-plane."""
+
+    def __post_init__(self) -> None:
+        """Reject edges whose arrays disagree (a mismatch would only show inside the solver)."""
+        m = len(self.q)
+        shapes = [np.shape(self.X_i), np.shape(self.X_j), np.shape(self.certainty)]
+        if self.normals_i is not None:
+            shapes.append(np.shape(self.normals_i))
+        if any(sh[0] != m for sh in shapes) or np.shape(self.X_i)[1:] != (3,) or np.shape(self.X_j)[1:] != (3,):
+            msg = f"edge ({self.i}, {self.j}) arrays disagree: {shapes} for {m} matches"
+            raise BackendError(msg)
+
+    @property
+    def point_to_plane(self) -> bool:
+        """Residuals along the normals (ICP edges) rather than full 3D (feature matches)."""
+        return self.normals_i is not None
 
     @classmethod
     def from_correspondences(cls, i: int, j: int, c: Correspondences, kind: EdgeKind = "odometry") -> Edge:
@@ -143,6 +165,37 @@ class _Prepared:
     X_j: FloatArray
     base: FloatArray
     """(M,) sqrt(q C) / sigma: whitening before Huber."""
+    n_i: FloatArray | None = None
+    """(M, 3) normals in camera i (point-to-plane edges)."""
+
+
+def _plane_jacobians(Ri: FloatArray, Rj: FloatArray, Xi: FloatArray, Xj: FloatArray, n: FloatArray,
+                     a: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """(M, 6) d r / d xi_i and d r / d xi_j of ``r = (R_i n) . a``, ``a = T_i X_i - T_j X_j`` (right perturbation).
+
+    ``T_i Exp(xi)`` turns both ``X_i`` and ``n`` with the camera, hence the two rotation terms for node i.
+    """
+    m = n @ Ri.T
+    Ji = np.concatenate([np.cross(n, a @ Ri) + np.cross(Xi, n), n], axis=1)
+    mj = m @ Rj
+    Jj = np.concatenate([-np.cross(Xj, mj), -mj], axis=1)
+    return Ji, Jj
+
+
+def _whitened(p: _Prepared, Ti: FloatArray, Tj: FloatArray, s: FloatArray, *, jacobians: bool,
+              ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
+    """An edge's residuals times ``s`` (flat) and, when asked, their Jacobians for nodes i and j."""
+    a = (p.X_i @ Ti[:3, :3].T + Ti[:3, 3]) - (p.X_j @ Tj[:3, :3].T + Tj[:3, 3])
+    if p.n_i is not None:  # point-to-plane: one scalar per pair
+        r: FloatArray = np.einsum("mk,mk->m", p.n_i @ Ti[:3, :3].T, a) * s
+        if not jacobians:
+            return r, None, None
+        Ji, Jj = _plane_jacobians(Ti[:3, :3], Tj[:3, :3], p.X_i, p.X_j, p.n_i, a)
+        return r, Ji * s[:, None], Jj * s[:, None]
+    r = (a * s[:, None]).ravel()
+    if not jacobians:
+        return r, None, None
+    return r, _point_jacobian(Ti[:3, :3], p.X_i, s), -_point_jacobian(Tj[:3, :3], p.X_j, s)
 
 
 def _huber_weight(e: FloatArray, k: float) -> FloatArray:
@@ -206,7 +259,7 @@ class PoseGraph:
             if len(idx) < cfg.min_matches_per_edge:
                 continue
             base = np.sqrt(e.q[idx] * e.certainty[idx]) / cfg.sigma_m
-            out.append(_Prepared(e, e.X_i[idx], e.X_j[idx], base))
+            out.append(_Prepared(e, e.X_i[idx], e.X_j[idx], base, None if e.normals_i is None else e.normals_i[idx]))
         return out
 
     def _anchored(self, prepared: list[_Prepared]) -> set[int]:
@@ -227,8 +280,13 @@ class PoseGraph:
 
     @staticmethod
     def _residuals(p: _Prepared, poses: dict[int, FloatArray]) -> FloatArray:
+        """(M, 3) point residuals, or (M, 1) point-to-plane ones."""
         Ti, Tj = poses[p.edge.i], poses[p.edge.j]
-        return (p.X_i @ Ti[:3, :3].T + Ti[:3, 3]) - (p.X_j @ Tj[:3, :3].T + Tj[:3, 3])
+        r = (p.X_i @ Ti[:3, :3].T + Ti[:3, 3]) - (p.X_j @ Tj[:3, :3].T + Tj[:3, 3])
+        if p.n_i is None:
+            return r
+        plane: FloatArray = np.einsum("mk,mk->m", p.n_i @ Ti[:3, :3].T, r)[:, None]
+        return plane
 
     def _cost(self, prepared: list[_Prepared], poses: dict[int, FloatArray]) -> tuple[float, float, int]:
         """Robust cost, RMS residual (m) and residual count."""
@@ -242,28 +300,24 @@ class PoseGraph:
         return total, float(np.sqrt(sq / max(n, 1))), n
 
     def _factor(self, p: _Prepared, s: FloatArray, free: set[int], poses: dict[int, FloatArray]) -> gtsam.CustomFactor:
-        """One CustomFactor with the whitened, Huber-weighted point residuals of an edge."""
+        """One CustomFactor with the whitened, Huber-weighted residuals of an edge (point or point-to-plane)."""
         i, j = p.edge.i, p.edge.j
         keys = [gtsam.symbol("k", n) for n in (i, j) if n in free]
         consts = {n: poses[n] for n in (i, j) if n not in free}
-        Xi, Xj = p.X_i, p.X_j
 
         def pose_of(n: int, values: gtsam.Values) -> FloatArray:
             return consts[n] if n in consts else values.atPose3(gtsam.symbol("k", n)).matrix()
 
         def error(_f: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-            Ti, Tj = pose_of(i, values), pose_of(j, values)
-            r = (Xi @ Ti[:3, :3].T + Ti[:3, 3]) - (Xj @ Tj[:3, :3].T + Tj[:3, 3])
+            r, Ji, Jj = _whitened(p, pose_of(i, values), pose_of(j, values), s, jacobians=H is not None)
             if H is not None:
-                slot = 0
-                if i in free:
-                    H[slot] = _point_jacobian(Ti[:3, :3], Xi, s)
-                    slot += 1
-                if j in free:
-                    H[slot] = -_point_jacobian(Tj[:3, :3], Xj, s)
-            return (r * s[:, None]).ravel()
+                slots = [J for n, J in ((i, Ji), (j, Jj)) if n in free and J is not None]
+                for k, J in enumerate(slots):
+                    H[k] = J
+            return r
 
-        return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * len(s)), keys, error)
+        dim = len(s) if p.n_i is not None else 3 * len(s)
+        return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(dim), keys, error)
 
     def _solve(self, graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> tuple[gtsam.Values, int]:
         cfg = self.config

@@ -1,7 +1,8 @@
 """Procedural test data for the backend, which needs no files, so tests always run.
 
-A box with a random multi-scale texture, rendered as real (pinhole) and virtual (orthographic,
-prior-like) keyframes.
+A box with a random multi-scale texture (or a curved, bumpy blob with random vertex colours: its
+depth constrains ICP in every direction, a box's two visible faces do not), rendered as real
+(pinhole) and virtual (orthographic, prior-like) keyframes.
 """
 
 from __future__ import annotations
@@ -90,6 +91,22 @@ def textured_box(size_m: tuple[float, float, float] = (0.12, 0.09, 0.07), tile_p
             uvs.append([corner_uv[i] for i in tri])
     return TexturedMesh(np.asarray(vertices, np.float64), np.asarray(triangles, np.int32),
                         np.asarray(uvs, np.float32), texture, name="noise_box")
+
+
+def bumpy_blob(radius_m: float = 0.05, bumps: float = 0.4, frequency: float = 5.0, resolution: int = 64,
+               seed: int = 0) -> TexturedMesh:
+    """A closed, curved, asymmetric shape: a sphere whose radius varies by a few random harmonics."""
+    rng = np.random.default_rng(seed)
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.0, resolution=resolution)
+    d = np.asarray(sphere.vertices)
+    scale = np.ones(len(d))
+    for _ in range(4):  # a few waves a few centimetres long: smooth at the scale of a depth pixel
+        k = rng.normal(size=3) * frequency
+        scale += bumps / 4 * np.sin(d @ k + rng.uniform(0, 2 * np.pi))
+    axes = np.array([1.0, 0.8, 0.65])  # elongated, so no two views look alike
+    vertices = d * scale[:, None] * axes * radius_m
+    colors = rng.integers(40, 255, (len(d), 3)).astype(np.uint8)
+    return TexturedMesh(vertices, np.asarray(sphere.triangles, np.int32), vertex_colors=colors, name="bumpy_blob")
 
 
 def camera_pose(azimuth_deg: float, elevation_deg: float, distance_m: float,

@@ -1,7 +1,7 @@
 """The backend of one object, behind one class.
 
-Keyframe decision, keyframe insertion with odometry and loop edges, pose-graph optimisation and
-relocalization.
+Keyframe decision, keyframe insertion with odometry, loop and geometric (ICP) edges, pose-graph
+optimisation and relocalization.
 
 Typical use from a tracking session::
 
@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from unpose_core.backend.errors import BackendError
+from unpose_core.backend.icp_edges import MODEL_NODE, IcpEdgeConfig, KeyframeCloud, icp_edge, keyframe_cloud, model_edge
 from unpose_core.backend.keyframes import KeyframeConfig, KeyframeDatabase, KeyframeDecision
 from unpose_core.backend.matching import Matcher, SiftConfig, SiftMatcher, VerifyConfig
 from unpose_core.backend.pose_graph import Edge, PoseGraph, PoseGraphConfig, PoseGraphResult
@@ -71,6 +72,7 @@ class BackendConfig:
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     loops: LoopConfig = field(default_factory=LoopConfig)
     graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    icp: IcpEdgeConfig = field(default_factory=IcpEdgeConfig)
     relocalization: RelocalizationConfig = field(default_factory=RelocalizationConfig)
     neighbours: int = 2
     """Odometry edges of a new keyframe: to this many keyframes closest in viewing direction."""
@@ -92,6 +94,8 @@ class KeyframeUpdate:
     loops: tuple[Edge, ...]
     """Loop edges added."""
     seconds: float
+    icp: tuple[Edge, ...] = ()
+    """Geometric edges added (the other keyframe = ``i``, the new one = ``j``)."""
 
 
 class Backend:
@@ -104,6 +108,7 @@ class Backend:
         self.db = KeyframeDatabase(matcher or SiftMatcher(c.sift), c.keyframes, c.verify, c.retrieval)
         self.graph = PoseGraph(c.graph)
         self._real_order: list[int] = []
+        self._clouds: dict[int, KeyframeCloud | None] = {}
 
     @property
     def poses(self) -> dict[int, FloatArray]:
@@ -157,7 +162,51 @@ class Backend:
             self.graph.fixed.add(kid)
         edges = self._odometry_edges(kid, decision, odometry_to)
         loops = self.detect_loops(kid) if detect_loops else []
-        return KeyframeUpdate(kid, tuple(edges), tuple(loops), time.perf_counter() - t0)
+        icp = self.icp_edges(kid) if self.config.icp.enabled else []
+        return KeyframeUpdate(kid, tuple(edges), tuple(loops), time.perf_counter() - t0, tuple(icp))
+
+    def _cloud(self, kid: int) -> KeyframeCloud | None:
+        if kid not in self._clouds:
+            self._clouds[kid] = keyframe_cloud(self.db[kid].keyframe, self.config.icp)
+        return self._clouds[kid]
+
+    def add_model_edge(self, keyframe_id: int, points: FloatArray, normals: FloatArray,
+                       weights: FloatArray | None = None) -> Edge | None:
+        """Join a real keyframe to the current model (object frame, fixed) at its present pose."""
+        cloud = self._cloud(keyframe_id)
+        if cloud is None:
+            return None
+        edge = model_edge(keyframe_id, cloud, self.db[keyframe_id].T_object_camera, points, normals, weights,
+                          self.config.icp)
+        if edge is not None:
+            if MODEL_NODE not in self.graph.poses:
+                self.graph.add_node(MODEL_NODE, np.eye(4), fixed=True)
+            self.graph.add_edge(edge)
+        return edge
+
+    def icp_edges(self, keyframe_id: int) -> list[Edge]:
+        """Add ICP edges from the keyframes (real or prior) closest in viewing direction to ``keyframe_id``."""
+        cfg = self.config.icp
+        entry = self.db[keyframe_id]
+        cloud = self._cloud(keyframe_id)
+        if cloud is None:
+            return []
+        edges = []
+        prior = {e.keyframe_id for e in self.db if e.is_virtual} if not cfg.to_prior_views else set()
+        exclude = {keyframe_id} | prior
+        for other, angle in self.db.closest(entry.T_object_camera, cfg.neighbours, exclude=exclude):
+            if angle > cfg.max_angle_deg:
+                break
+            other_cloud = self._cloud(other)
+            if other_cloud is None:
+                continue
+            fit = icp_edge(other, other_cloud, self.db[other].T_object_camera, keyframe_id, cloud,
+                           entry.T_object_camera, cfg)
+            log.debug("ICP edge %d-%d (%.0f deg apart): %s", other, keyframe_id, angle, fit.reason)
+            if fit.edge is not None:
+                self.graph.add_edge(fit.edge)
+                edges.append(fit.edge)
+        return edges
 
     def _odometry_edges(self, kid: int, decision: KeyframeDecision | None,
                         odometry_to: Sequence[int] | None) -> list[Edge]:

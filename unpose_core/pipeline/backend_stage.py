@@ -124,6 +124,8 @@ class BackendStage:
             return
         try:
             self.backend.add_keyframe(keyframe, keyframe_id=keyframe_id)
+            if self.cfg.backend.icp.enabled and self.cfg.backend.icp.to_model and self.model is not None:
+                self.backend.add_model_edge(keyframe_id, self.model.points, self.model.normals, self.model.weights)
             result = self.backend.optimize()
         except BackendError as err:
             log.warning("object %d: pose graph not updated: %s", self.object_id, err)
