@@ -38,10 +38,12 @@ def test_vocabulary_and_tfidf_retrieval_rank_the_revisited_view_first(mesh) -> N
     assert fixed.vocabulary.size == 16
 
 
-def test_loop_closure_finds_the_closing_edge_and_corrects_drift(mesh) -> None:
+@pytest.mark.parametrize("window_after", [40, 10])
+def test_loop_closure_finds_the_closing_edge_and_corrects_drift(mesh, window_after) -> None:
     rng = np.random.default_rng(0)
     n, turns = 24, 1.2  # 18 deg apart; keyframe 20 is back at keyframe 0's viewpoint
-    backend = BackendConfig().setup()
+    # window_after = 10: a graph that size solves locally, except after a loop: the loop still closes
+    backend = BackendConfig(window_after=window_after).setup()
     gt, order, drift = {}, [], np.eye(4)
     for kf in orbit_keyframes(mesh, n, turns=turns):
         drift = perturb_pose(np.eye(4), 0.0015, 0.4, rng) @ drift

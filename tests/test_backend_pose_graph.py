@@ -138,3 +138,29 @@ def test_unanchored_nodes_are_left_alone_and_a_graph_without_fixed_nodes_is_an_e
     assert res.skipped == (2,)
     with pytest.raises(BackendError, match="unknown node"):
         graph.add_edge(_point_edge(rng, {**gt, 7: gt[0]}, pts, 0, 7))
+
+
+def test_a_large_graph_refines_only_the_new_keyframes_neighbourhood_unless_asked_for_all() -> None:
+    rng = np.random.default_rng(2)
+    mesh = textured_box(seed=3)
+    backend = BackendConfig(window_after=8, window_hops=1).setup()
+    backend.add_virtual_keyframes(virtual_views(mesh))
+    gt = {}
+    for k, kf in enumerate(orbit_keyframes(mesh, 12)):
+        est = kf.T_object_camera if k == 0 else perturb_pose(kf.T_object_camera, 0.01, 2.0, rng)
+        gt[backend.add_keyframe(with_pose(kf, est), detect_loops=False).keyframe_id] = kf.T_object_camera
+    last = max(gt)
+    window = backend.graph.within(last, 1)
+    assert last in window
+    assert len(window) < len(backend.graph.poses)
+    before = backend.poses
+    local = backend.optimize()
+    moved = {n for n in before if not np.array_equal(before[n], local.poses[n])}
+    assert moved
+    assert moved <= window  # everything outside the window held exactly where it was
+    assert pose_error(local.poses[last], gt[last])[0] < pose_error(before[last], gt[last])[0]
+    assert local.num_edges < len(backend.graph.edges)
+    full = backend.optimize(full=True)
+    assert full.num_edges > local.num_edges
+    free = [i for i in gt if i != min(gt)]
+    assert _mean_err(full.poses, gt, free)[0] < _mean_err(local.poses, gt, free)[0]

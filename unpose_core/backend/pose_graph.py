@@ -38,6 +38,8 @@ import numpy as np
 from unpose_core.backend.errors import BackendError
 
 if TYPE_CHECKING:
+    from collections.abc import Collection
+
     from unpose_core.backend.matching import Correspondences
     from unpose_core.interfaces import FloatArray
 
@@ -334,16 +336,33 @@ class PoseGraph:
         result = opt.optimize()
         return result, int(opt.iterations())
 
-    def optimize(self) -> PoseGraphResult:
-        """Refine every free node tied to a fixed one; updates :attr:`poses` and returns them."""
+    def within(self, node_id: int, hops: int) -> set[int]:
+        """Nodes at most ``hops`` edges from ``node_id`` (itself included)."""
+        adj: dict[int, set[int]] = {}
+        for e in self.edges:
+            adj.setdefault(e.i, set()).add(e.j)
+            adj.setdefault(e.j, set()).add(e.i)
+        seen, frontier = {node_id}, {node_id}
+        for _ in range(max(hops, 0)):
+            frontier = {m for n in frontier for m in adj.get(n, ())} - seen
+            seen |= frontier
+        return seen
+
+    def optimize(self, only: Collection[int] | None = None) -> PoseGraphResult:
+        """Refine every free node tied to a fixed one; updates :attr:`poses` and returns them.
+
+        ``only``: refine just these nodes (a local window); every other node is held where it is,
+        as a constant, so the solve costs what the window's edges cost.
+        """
         t0 = time.perf_counter()
         if not self.fixed:
             msg = "the pose graph has no fixed node (add the prior views or fix the first real keyframe)"
             raise BackendError(msg)
         cfg = self.config
         prepared = self._prepare()
-        free = self._anchored(prepared)
-        skipped = tuple(sorted(set(self.poses) - self.fixed - free))
+        anchored = self._anchored(prepared)
+        free = anchored if only is None else anchored & set(only)
+        skipped = tuple(sorted(set(self.poses) - self.fixed - anchored))
         if skipped:
             log.info("pose graph: nodes %s have no edge path to a fixed node; left unchanged", skipped)
         prepared = [p for p in prepared if (p.edge.i in free or p.edge.j in free)]

@@ -78,6 +78,13 @@ class BackendConfig:
     """Odometry edges of a new keyframe: to this many keyframes closest in viewing direction."""
     fix_first_real: bool = True
     """Hold the first real keyframe fixed (it defines the object frame); prior views are always fixed."""
+    window_after: int = 40
+    """Above this many keyframes (prior views included), the solve after a new keyframe refines only
+    its neighbourhood (``window_hops``) and holds the rest: the cost of a full re-solve grows with the
+    graph (0.8 s at 100 keyframes) while a new view moves little beyond its neighbours. A new loop
+    edge always gets a full solve, since closing a loop must move the whole loop. 0: always full."""
+    window_hops: int = 2
+    """Edges from the new keyframe to the edge of its window."""
 
     def setup(self, matcher: Matcher | None = None) -> Backend:
         """Build the backend (default matcher: SIFT with ``sift``)."""
@@ -109,6 +116,8 @@ class Backend:
         self.graph = PoseGraph(c.graph)
         self._real_order: list[int] = []
         self._clouds: dict[int, KeyframeCloud | None] = {}
+        self._last_added: int | None = None
+        self._needs_full_solve = False
 
     @property
     def poses(self) -> dict[int, FloatArray]:
@@ -163,6 +172,7 @@ class Backend:
         edges = self._odometry_edges(kid, decision, odometry_to)
         loops = self.detect_loops(kid) if detect_loops else []
         icp = self.icp_edges(kid) if self.config.icp.enabled else []
+        self._last_added = kid
         return KeyframeUpdate(kid, tuple(edges), tuple(loops), time.perf_counter() - t0, tuple(icp))
 
     def _cloud(self, kid: int) -> KeyframeCloud | None:
@@ -264,11 +274,23 @@ class Backend:
             e = Edge.from_correspondences(keyframe_id, other, c, kind="loop")
             self.graph.add_edge(e)
             loops.append(e)
+        self._needs_full_solve |= bool(loops)  # a closed loop must move the whole loop, not a window
         return loops
 
-    def optimize(self) -> PoseGraphResult:
-        """Optimise the pose graph; the database takes the refined poses. Give ``result.poses`` to mapping."""
-        result = self.graph.optimize()
+    def optimize(self, *, full: bool = False) -> PoseGraphResult:
+        """Optimise the pose graph; the database takes the refined poses. Give ``result.poses`` to mapping.
+
+        In a large graph (``window_after``) only the last keyframe's neighbourhood is refined, unless a
+        loop was closed since the last full solve or ``full`` asks for one.
+        """
+        c = self.config
+        local = (not full and not self._needs_full_solve and self._last_added is not None
+                 and 0 < c.window_after < len(self.graph.poses))
+        if local and self._last_added is not None:
+            result = self.graph.optimize(only=self.graph.within(self._last_added, c.window_hops))
+        else:
+            result = self.graph.optimize()
+            self._needs_full_solve = False
         self.db.update_poses(result.poses)
         return result
 
