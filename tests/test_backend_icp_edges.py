@@ -9,7 +9,7 @@ import pytest
 from unpose_core._open3d import o3d
 from unpose_core.backend import BackendConfig, Edge, PoseGraph
 from unpose_core.backend.icp_edges import MODEL_NODE, IcpEdgeConfig, icp_edge, keyframe_cloud
-from unpose_core.backend.pose_graph import _plane_jacobians
+from unpose_core.backend.residuals import plane_jacobians
 from unpose_core.backend.rigid import pose_error
 from unpose_core.backend.synthetic import (
     bumpy_blob,
@@ -59,7 +59,7 @@ def test_point_to_plane_jacobians_match_finite_differences() -> None:
         return np.einsum("mk,mk->m", n @ Ti[:3, :3].T, a)
 
     a = (Xi @ Ti[:3, :3].T + Ti[:3, 3]) - (Xj @ Tj[:3, :3].T + Tj[:3, 3])
-    Ji, Jj = _plane_jacobians(Ti[:3, :3], Tj[:3, :3], Xi, Xj, n, a)
+    Ji, Jj = plane_jacobians(Ti[:3, :3], Tj[:3, :3], Xi, Xj, n, a)
     h = 1e-6
     for k in range(6):
         xi = np.zeros(6)

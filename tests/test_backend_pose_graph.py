@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from unpose_core.backend import BackendConfig, BackendError, Edge, PoseGraph, PoseGraphConfig
+from unpose_core.backend import BackendConfig, BackendError, Edge, PoseGraph, PoseGraphConfig, PosePrior
 from unpose_core.backend.rigid import pose_error
 from unpose_core.backend.synthetic import (
     camera_pose,
@@ -164,3 +164,27 @@ def test_a_large_graph_refines_only_the_new_keyframes_neighbourhood_unless_asked
     assert full.num_edges > local.num_edges
     free = [i for i in gt if i != min(gt)]
     assert _mean_err(full.poses, gt, free)[0] < _mean_err(local.poses, gt, free)[0]
+
+
+def test_a_pose_prior_pulls_a_node_by_its_weight_and_places_one_without_edges() -> None:
+    gt, pts = _ring(3)
+    rng = np.random.default_rng(4)
+    guess = gt[1].copy()
+    guess[:3, 3] += [0.02, 0.0, 0.0]
+
+    def solve(sigma_m: float, with_edge: bool = True) -> np.ndarray:
+        g = PoseGraph()
+        g.add_node(0, gt[0], fixed=True)
+        g.add_node(1, perturb_pose(gt[1], 0.01, 2.0, rng))
+        if with_edge:
+            g.add_edge(_point_edge(rng, gt, pts, 0, 1, noise=0.0))
+        g.add_prior(1, PosePrior(guess, np.deg2rad(1.0), sigma_m))
+        return g.optimize().poses[1]
+
+    loose, tight = solve(1.0), solve(1e-5)
+    assert pose_error(loose, gt[1])[0] < 1e-4  # the exact matches win over a loose prior
+    assert pose_error(tight, guess)[0] < 1e-3  # a tight prior wins over the matches
+    # a node with no edge at all is placed by its prior alone (not skipped as unanchored)
+    assert pose_error(solve(0.01, with_edge=False), guess)[0] < 1e-6
+    with pytest.raises(BackendError, match="unknown node"):
+        PoseGraph().add_prior(5, PosePrior(np.eye(4), 0.1, 0.1))

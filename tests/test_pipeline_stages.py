@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from unpose_core.backend import BackendConfig
+from unpose_core.backend import BackendConfig, GuessPriorConfig
 from unpose_core.backend.icp_edges import MODEL_NODE, IcpEdgeConfig
 from unpose_core.backend.rigid import pose_error
 from unpose_core.backend.synthetic import (
@@ -170,6 +170,21 @@ def test_backend_stage_with_geometric_edges_joins_each_fused_view_to_the_model_a
     assert {e.j for e in geometric if e.i == MODEL_NODE} == set(fused)  # one model edge per fused view
     assert any(e.i != MODEL_NODE for e in geometric)  # and ICP edges to neighbouring views
     assert MODEL_NODE not in stage.record().poses  # the model node is the graph's, not a keyframe
+
+
+def test_backend_stage_puts_a_candidates_independent_guess_into_the_graph_when_asked() -> None:
+    for enabled in (False, True):
+        stage = BackendStage(SessionConfig(backend=BackendConfig(guess_prior=GuessPriorConfig(enabled=enabled))), 4)
+        real = [as_keyframe(k) for k in orbit_keyframes(MESH, 6, turns=0.25, elevation_deg=(30.0, 30.0))]
+        virtual = tuple(as_keyframe(v) for v in virtual_views(MESH))
+        stage.start(InitialKeyframes(True, "", real[0], virtual, None, np.linalg.inv(real[0].T_object_camera)))
+        stage.set_model(measured_model())
+        guess = real[1].T_object_camera.copy()
+        guess[:3, 3] += [0.004, 0.0, 0.0]  # 4 mm off, within the verification's guess veto
+        c = KeyframeCandidate(4, candidate_keyframe_id(10**9), 10**9, real[1], T_object_camera_guess=guess)
+        assert stage.offer(c)[0].accepted
+        assert stage.backend is not None
+        assert (c.keyframe_id in stage.backend.graph.priors) == enabled
 
 
 def test_backend_stage_counts_the_keyframe_limit() -> None:

@@ -7,6 +7,7 @@ Matching, keyframe policy, retrieval, pose graph (GTSAM), relocalization. Entry 
 from __future__ import annotations
 
 from unpose_core.backend.errors import BackendError
+from unpose_core.backend.icp_edges import IcpEdgeConfig
 from unpose_core.backend.keyframes import KeyframeConfig, KeyframeDatabase, KeyframeDecision, KeyframeEntry
 from unpose_core.backend.matching import (
     Correspondences,
@@ -18,10 +19,10 @@ from unpose_core.backend.matching import (
     VerifyConfig,
     correspond,
 )
-from unpose_core.backend.pose_graph import Edge, PoseGraph, PoseGraphConfig, PoseGraphResult
+from unpose_core.backend.pose_graph import Edge, PoseGraph, PoseGraphConfig, PoseGraphResult, PosePrior
 from unpose_core.backend.relocalization import RelocalizationConfig, RelocalizationResult, relocalize
 from unpose_core.backend.retrieval import BowIndex, RetrievalConfig, Vocabulary
-from unpose_core.backend.system import Backend, BackendConfig, KeyframeUpdate, LoopConfig
+from unpose_core.backend.system import Backend, BackendConfig, GuessPriorConfig, KeyframeUpdate, LoopConfig
 from unpose_core.backend.views import KeyframeLike, View
 
 __all__ = [
@@ -32,6 +33,8 @@ __all__ = [
     "Correspondences",
     "Edge",
     "Features",
+    "GuessPriorConfig",
+    "IcpEdgeConfig",
     "KeyframeConfig",
     "KeyframeDatabase",
     "KeyframeDecision",
@@ -44,6 +47,7 @@ __all__ = [
     "PoseGraph",
     "PoseGraphConfig",
     "PoseGraphResult",
+    "PosePrior",
     "RelocalizationConfig",
     "RelocalizationResult",
     "RetrievalConfig",

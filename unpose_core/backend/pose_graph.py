@@ -21,6 +21,9 @@ point-to-plane residual ``r = (R_i n_i) . (T_i X_i - T_j X_j)`` instead: one sca
 pair of overlapping depth clouds constrains the poses without needing the matched points to be the
 same surface point (ICP's nearest neighbours are not), only on the same surface.
 
+A node may also carry a pose prior (``gtsam.PriorFactorPose3``): an independent guess of its pose,
+such as an arm-mounted camera's forward kinematics through TF, weighted by its standard deviations.
+
 Fixed nodes (the prior's virtual views and the first real keyframe) are constants, not variables, so
 they cannot move at all; factors to them are unary.
 """
@@ -36,6 +39,7 @@ import gtsam
 import numpy as np
 
 from unpose_core.backend.errors import BackendError
+from unpose_core.backend.residuals import huber_rho, huber_weight, whitened
 
 if TYPE_CHECKING:
     from collections.abc import Collection
@@ -143,21 +147,19 @@ class PoseGraphResult:
     """Free nodes left unchanged because no edge path ties them to a fixed node."""
 
 
-def _skew(p: FloatArray) -> FloatArray:
-    """(M, 3, 3) cross-product matrices."""
-    S = np.zeros((len(p), 3, 3))
-    S[:, 0, 1], S[:, 0, 2] = -p[:, 2], p[:, 1]
-    S[:, 1, 0], S[:, 1, 2] = p[:, 2], -p[:, 0]
-    S[:, 2, 0], S[:, 2, 1] = -p[:, 1], p[:, 0]
-    return S
+@dataclass(frozen=True)
+class PosePrior:
+    """An independent guess of one node's pose and how far to trust it."""
 
+    T_object_camera: FloatArray
+    rotation_sigma_rad: float
+    translation_sigma_m: float
 
-def _point_jacobian(R: FloatArray, X: FloatArray, s: FloatArray) -> FloatArray:
-    """(3M, 6) d(s * (R X + t)) / d xi for GTSAM's right perturbation ``T Exp(xi)``, ``xi = (omega, v)``."""
-    J = np.empty((len(X), 3, 6))
-    J[:, :, :3] = -np.einsum("ab,mbc->mac", R, _skew(X))
-    J[:, :, 3:] = R[None]
-    return (J * s[:, None, None]).reshape(-1, 6)
+    def factor(self, node_id: int) -> gtsam.PriorFactorPose3:
+        """The GTSAM factor on node ``node_id`` (tangent order rotation, then translation)."""
+        sigmas = np.array([self.rotation_sigma_rad] * 3 + [self.translation_sigma_m] * 3)
+        return gtsam.PriorFactorPose3(gtsam.symbol("k", node_id), gtsam.Pose3(self.T_object_camera),
+                                      gtsam.noiseModel.Diagonal.Sigmas(sigmas))
 
 
 @dataclass
@@ -171,43 +173,6 @@ class _Prepared:
     """(M, 3) normals in camera i (point-to-plane edges)."""
 
 
-def _plane_jacobians(Ri: FloatArray, Rj: FloatArray, Xi: FloatArray, Xj: FloatArray, n: FloatArray,
-                     a: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """(M, 6) d r / d xi_i and d r / d xi_j of ``r = (R_i n) . a``, ``a = T_i X_i - T_j X_j`` (right perturbation).
-
-    ``T_i Exp(xi)`` turns both ``X_i`` and ``n`` with the camera, hence the two rotation terms for node i.
-    """
-    m = n @ Ri.T
-    Ji = np.concatenate([np.cross(n, a @ Ri) + np.cross(Xi, n), n], axis=1)
-    mj = m @ Rj
-    Jj = np.concatenate([-np.cross(Xj, mj), -mj], axis=1)
-    return Ji, Jj
-
-
-def _whitened(p: _Prepared, Ti: FloatArray, Tj: FloatArray, s: FloatArray, *, jacobians: bool,
-              ) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
-    """An edge's residuals times ``s`` (flat) and, when asked, their Jacobians for nodes i and j."""
-    a = (p.X_i @ Ti[:3, :3].T + Ti[:3, 3]) - (p.X_j @ Tj[:3, :3].T + Tj[:3, 3])
-    if p.n_i is not None:  # point-to-plane: one scalar per pair
-        r: FloatArray = np.einsum("mk,mk->m", p.n_i @ Ti[:3, :3].T, a) * s
-        if not jacobians:
-            return r, None, None
-        Ji, Jj = _plane_jacobians(Ti[:3, :3], Tj[:3, :3], p.X_i, p.X_j, p.n_i, a)
-        return r, Ji * s[:, None], Jj * s[:, None]
-    r = (a * s[:, None]).ravel()
-    if not jacobians:
-        return r, None, None
-    return r, _point_jacobian(Ti[:3, :3], p.X_i, s), -_point_jacobian(Tj[:3, :3], p.X_j, s)
-
-
-def _huber_weight(e: FloatArray, k: float) -> FloatArray:
-    return np.where(e <= k, 1.0, k / np.maximum(e, 1e-12))
-
-
-def _huber_rho(e: FloatArray, k: float) -> FloatArray:
-    return np.where(e <= k, 0.5 * e * e, k * e - 0.5 * k * k)
-
-
 @dataclass
 class PoseGraph:
     """Keyframe poses (nodes) and match edges; :meth:`optimize` refines the free nodes in place."""
@@ -216,6 +181,14 @@ class PoseGraph:
     poses: dict[int, FloatArray] = field(default_factory=dict)
     fixed: set[int] = field(default_factory=set)
     edges: list[Edge] = field(default_factory=list)
+    priors: dict[int, PosePrior] = field(default_factory=dict)
+
+    def add_prior(self, node_id: int, prior: PosePrior) -> None:
+        """Give an existing node a pose prior (replacing any earlier one)."""
+        if node_id not in self.poses:
+            msg = f"prior on unknown node {node_id}"
+            raise BackendError(msg)
+        self.priors[node_id] = prior
 
     def add_node(self, node_id: int, T_object_camera: FloatArray, *, fixed: bool = False) -> None:
         """Add (or reset) a node."""
@@ -265,13 +238,13 @@ class PoseGraph:
         return out
 
     def _anchored(self, prepared: list[_Prepared]) -> set[int]:
-        """Free nodes connected (through used edges) to a fixed node."""
+        """Free nodes connected (through used edges) to a fixed node or to a node with a prior."""
         adj: dict[int, set[int]] = {}
         for p in prepared:
             adj.setdefault(p.edge.i, set()).add(p.edge.j)
             adj.setdefault(p.edge.j, set()).add(p.edge.i)
-        seen = set(self.fixed)
-        stack = list(self.fixed)
+        seen = set(self.fixed) | set(self.priors)  # a prior places a node on its own
+        stack = list(seen)
         while stack:
             n = stack.pop()
             for m in adj.get(n, ()):
@@ -296,7 +269,7 @@ class PoseGraph:
         for p in prepared:
             r = self._residuals(p, poses)
             d = np.linalg.norm(r, axis=1)
-            total += float(_huber_rho(d * p.base, self.config.huber_k).sum())
+            total += float(huber_rho(d * p.base, self.config.huber_k).sum())
             sq += float((d * d).sum())
             n += len(d)
         return total, float(np.sqrt(sq / max(n, 1))), n
@@ -311,7 +284,8 @@ class PoseGraph:
             return consts[n] if n in consts else values.atPose3(gtsam.symbol("k", n)).matrix()
 
         def error(_f: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-            r, Ji, Jj = _whitened(p, pose_of(i, values), pose_of(j, values), s, jacobians=H is not None)
+            r, Ji, Jj = whitened(p.X_i, p.X_j, p.n_i, pose_of(i, values), pose_of(j, values), s,
+                                 jacobians=H is not None)
             if H is not None:
                 slots = [J for n, J in ((i, Ji), (j, Jj)) if n in free and J is not None]
                 for k, J in enumerate(slots):
@@ -369,12 +343,15 @@ class PoseGraph:
         e0, rmse0, n_res = self._cost(prepared, self.poses)
         poses = {k: v.copy() for k, v in self.poses.items()}
         iterations = 0
-        if free and prepared:
+        priors = {n: pr for n, pr in self.priors.items() if n in free}
+        if free and (prepared or priors):
             for _ in range(max(cfg.irls_rounds, 1)):
                 graph = gtsam.NonlinearFactorGraph()
+                for n, pr in priors.items():
+                    graph.add(pr.factor(n))
                 for p in prepared:
                     d = np.linalg.norm(self._residuals(p, poses), axis=1) * p.base
-                    s = p.base * np.sqrt(_huber_weight(d, cfg.huber_k))
+                    s = p.base * np.sqrt(huber_weight(d, cfg.huber_k))
                     graph.add(self._factor(p, s, free, poses))
                 initial = gtsam.Values()
                 for n in free:

@@ -29,7 +29,7 @@ from unpose_core.backend.errors import BackendError
 from unpose_core.backend.icp_edges import MODEL_NODE, IcpEdgeConfig, KeyframeCloud, icp_edge, keyframe_cloud, model_edge
 from unpose_core.backend.keyframes import KeyframeConfig, KeyframeDatabase, KeyframeDecision
 from unpose_core.backend.matching import Matcher, SiftConfig, SiftMatcher, VerifyConfig
-from unpose_core.backend.pose_graph import Edge, PoseGraph, PoseGraphConfig, PoseGraphResult
+from unpose_core.backend.pose_graph import Edge, PoseGraph, PoseGraphConfig, PoseGraphResult, PosePrior
 from unpose_core.backend.relocalization import RelocalizationConfig, RelocalizationResult, relocalize
 from unpose_core.backend.retrieval import RetrievalConfig
 from unpose_core.backend.rigid import pose_error
@@ -63,6 +63,20 @@ class LoopConfig:
 
 
 @dataclass(frozen=True)
+class GuessPriorConfig:
+    """A keyframe's independent pose guess as a pose-graph prior factor.
+
+    The guess is odometry, or on an arm forward kinematics through TF; it is also where tracking starts.
+    """
+
+    enabled: bool = False
+    """Off by default: the benchmark's odometry drifts (1 deg and 1 cm per 10 frames), and holding
+    references to it placed LM-O's worse than tracking does (README, Evaluation)."""
+    rotation_sigma_deg: float = 2.0
+    translation_sigma_m: float = 0.01
+
+
+@dataclass(frozen=True)
 class BackendConfig:
     """Everything the backend of one object needs."""
 
@@ -73,6 +87,7 @@ class BackendConfig:
     loops: LoopConfig = field(default_factory=LoopConfig)
     graph: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     icp: IcpEdgeConfig = field(default_factory=IcpEdgeConfig)
+    guess_prior: GuessPriorConfig = field(default_factory=GuessPriorConfig)
     relocalization: RelocalizationConfig = field(default_factory=RelocalizationConfig)
     neighbours: int = 2
     """Odometry edges of a new keyframe: to this many keyframes closest in viewing direction."""
@@ -179,6 +194,12 @@ class Backend:
         if kid not in self._clouds:
             self._clouds[kid] = keyframe_cloud(self.db[kid].keyframe, self.config.icp)
         return self._clouds[kid]
+
+    def add_pose_guess(self, keyframe_id: int, T_object_camera_guess: FloatArray) -> None:
+        """An independent guess of a keyframe's pose as a prior factor (``guess_prior`` sets its weight)."""
+        c = self.config.guess_prior
+        self.graph.add_prior(keyframe_id, PosePrior(np.asarray(T_object_camera_guess, np.float64),
+                                                    float(np.deg2rad(c.rotation_sigma_deg)), c.translation_sigma_m))
 
     def add_model_edge(self, keyframe_id: int, points: FloatArray, normals: FloatArray,
                        weights: FloatArray | None = None) -> Edge | None:

@@ -3,7 +3,8 @@
 1. Start: the prior's views (fixed) and the first real view (fixed: it defines the object frame).
 2. A candidate: verified against the current model (:mod:`unpose_core.pipeline.verification`) and
    the keyframe limit; an accepted one joins the database and the GTSAM pose graph (odometry and
-   loop edges from SIFT matches), the graph is optimised, and the refined poses go to mapping and
+   loop edges from SIFT matches; optionally ICP edges to its neighbours and the model, and its
+   independent pose guess as a prior), the graph is optimised, and the refined poses go to mapping and
    tracking (``KeyframePosesRecord``). With ``use_backend`` off (the "no bundle adjustment"
    ablation) accepted candidates keep their tracked poses.
 3. Relocalization: a lost frame is matched against the keyframes (retrieval + PnP).
@@ -115,17 +116,20 @@ class BackendStage:
             return verdict, None
         self.poses[candidate.keyframe_id] = np.asarray(candidate.keyframe.T_object_camera, np.float64)
         if self.backend is not None:
-            self._optimize(candidate.keyframe, candidate.keyframe_id)
+            self._optimize(candidate)
         self.graph_version += 1
         return verdict, self.record()
 
-    def _optimize(self, keyframe: Keyframe, keyframe_id: int) -> None:
+    def _optimize(self, candidate: KeyframeCandidate) -> None:
         if self.backend is None:  # the "no bundle adjustment" ablation: poses stay as tracked
             return
+        keyframe_id, c = candidate.keyframe_id, self.cfg.backend
         try:
-            self.backend.add_keyframe(keyframe, keyframe_id=keyframe_id)
-            if self.cfg.backend.icp.enabled and self.cfg.backend.icp.to_model and self.model is not None:
+            self.backend.add_keyframe(candidate.keyframe, keyframe_id=keyframe_id)
+            if c.icp.enabled and c.icp.to_model and self.model is not None:
                 self.backend.add_model_edge(keyframe_id, self.model.points, self.model.normals, self.model.weights)
+            if c.guess_prior.enabled and candidate.T_object_camera_guess is not None:
+                self.backend.add_pose_guess(keyframe_id, candidate.T_object_camera_guess)
             result = self.backend.optimize()
         except BackendError as err:
             log.warning("object %d: pose graph not updated: %s", self.object_id, err)
