@@ -61,3 +61,22 @@ def test_loop_closure_finds_the_closing_edge_and_corrects_drift(mesh, window_aft
     result = backend.optimize()
     after = np.mean([pose_error(result.poses[i], gt[i])[0] for i in order[1:]])
     assert after < 0.5 * before
+
+
+def test_a_loop_that_only_places_the_new_keyframe_is_solved_in_its_window(mesh) -> None:
+    # A drift-free orbit: a new view that closes loops to it needs no full solve, only its own window.
+    rng = np.random.default_rng(1)
+    backend = BackendConfig(window_after=10, window_hops=1).setup()
+    order = []
+    for kf in orbit_keyframes(mesh, 24, turns=1.2):
+        order.append(backend.add_keyframe(kf, odometry_to=order[-1:]).keyframe_id)
+    backend.optimize(full=True)
+    revisit = orbit_keyframes(mesh, 24, turns=1.2)[1]
+    guess = perturb_pose(revisit.T_object_camera, 0.005, 1.0, rng)
+    update = backend.add_keyframe(with_pose(revisit, guess), odometry_to=order[-1:])
+    assert update.loops, "the revisit closes a loop"
+    result = backend.optimize()
+    assert result.num_edges < len(backend.graph.edges)  # the window, not the whole graph
+    dt, dr = pose_error(result.poses[update.keyframe_id], revisit.T_object_camera)
+    assert dt < 0.002
+    assert dr < 0.3

@@ -25,7 +25,7 @@ import json
 import logging
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -77,10 +77,13 @@ class BackendBenchConfig:
     """Kinect-like depth noise (``sim.noise.DepthNoiseModel`` defaults) on every real view."""
     icp_edges: bool = False
     """Geometric (ICP) edges as well as feature matches (``IcpEdgeConfig.enabled``)."""
+    window_after: int | None = None
+    """``BackendConfig.window_after`` (None: its default; 0: every solve over the whole graph)."""
 
     def backend(self) -> Backend:
         """A backend as this run configures it."""
-        return BackendConfig(icp=IcpEdgeConfig(enabled=self.icp_edges)).setup()
+        c = BackendConfig(icp=IcpEdgeConfig(enabled=self.icp_edges))
+        return (c if self.window_after is None else replace(c, window_after=self.window_after)).setup()
 
     @property
     def noise(self) -> DepthNoiseModel | None:
@@ -281,11 +284,17 @@ def run_bench(cfg: BackendBenchConfig) -> dict[str, Any]:
     }
 
 
+def _window_after(config: dict[str, Any]) -> int:
+    given = config.get("window_after")
+    return BackendConfig().window_after if given is None else int(given)
+
+
 def _markdown(r: dict[str, Any]) -> str:
     pg, lc, rl = r["pose_graph"], r["loops"], r["relocalization"]
     lines = ["# Backend benchmark (synthetic textured boxes)", "",
              (f"Seeds: {r['config']['seeds']}; depth noise: {r['config']['depth_noise']}; "
               f"ICP edges: {r['config'].get('icp_edges', False)}; "
+              f"local window above: {_window_after(r['config'])} keyframes (0: never); "
               f"total {r['seconds']:.0f} s."), "",
              "## Pose graph (perturbed keyframes)", "",
              "| setting | before (cm / deg) | after (cm / deg) | fixed frames moved | solve (s) |",
@@ -331,12 +340,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=d.threads, help="OpenCV threads (0 = default)")
     p.add_argument("--depth-noise", action="store_true", help="Kinect-like depth noise on the real views")
     p.add_argument("--icp-edges", action="store_true", help="geometric (ICP) pose-graph edges as well")
+    p.add_argument("--window-after", type=int, default=None,
+                   help="solve a local window above this many keyframes (default: the backend's; 0: always full)")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     cfg = BackendBenchConfig(seeds=max(1, a.seeds), perturb_m=a.perturb_cm / 100.0, perturb_deg=a.perturb_deg,
                              reloc_queries=max(1, a.reloc_queries), timing_sizes=tuple(a.timing_sizes),
                              timing_repeats=max(1, a.timing_repeats), threads=a.threads,
-                             depth_noise=a.depth_noise, icp_edges=a.icp_edges)
+                             depth_noise=a.depth_noise, icp_edges=a.icp_edges,
+                             window_after=a.window_after)
     result = run_bench(cfg)
     text = json.dumps(result, indent=2)
     if a.out is not None:

@@ -60,6 +60,12 @@ class LoopConfig:
     outliers from repeated texture; drift over one object orbit stays well below)."""
     max_translation_m: float = 0.15
     """Same for the relative translation."""
+    settled_deg: float = 0.5
+    """In a large graph a loop edge is first solved in the new keyframe's window (its loop partners are
+    in it); only where the window's poses still disagree with the loop's measured relative pose by
+    more than this rotation ...; a loop that only placed the new keyframe costs no full solve."""
+    settled_m: float = 0.003
+    """... or this translation does the whole graph move (a closed loop with drift to spread)."""
 
 
 @dataclass(frozen=True)
@@ -132,7 +138,8 @@ class Backend:
         self._real_order: list[int] = []
         self._clouds: dict[int, KeyframeCloud | None] = {}
         self._last_added: int | None = None
-        self._needs_full_solve = False
+        self._open_loops: list[tuple[int, int, FloatArray]] = []
+        """Loop edges not yet settled by a solve: (new keyframe, partner, measured ``T_new_partner``)."""
 
     @property
     def poses(self) -> dict[int, FloatArray]:
@@ -295,25 +302,41 @@ class Backend:
             e = Edge.from_correspondences(keyframe_id, other, c, kind="loop")
             self.graph.add_edge(e)
             loops.append(e)
-        self._needs_full_solve |= bool(loops)  # a closed loop must move the whole loop, not a window
+            self._open_loops.append((keyframe_id, other, c.T_a_b))
         return loops
 
     def optimize(self, *, full: bool = False) -> PoseGraphResult:
         """Optimise the pose graph; the database takes the refined poses. Give ``result.poses`` to mapping.
 
-        In a large graph (``window_after``) only the last keyframe's neighbourhood is refined, unless a
-        loop was closed since the last full solve or ``full`` asks for one.
+        In a large graph (``window_after``) only the last keyframe's neighbourhood is refined; a full
+        solve follows when a loop closed since the last one is not settled by that window (drift to
+        spread over the loop: :attr:`LoopConfig.settled_deg`), or when ``full`` asks for one.
         """
         c = self.config
-        local = (not full and not self._needs_full_solve and self._last_added is not None
-                 and 0 < c.window_after < len(self.graph.poses))
+        local = (not full and self._last_added is not None and 0 < c.window_after < len(self.graph.poses))
+        result = None
         if local and self._last_added is not None:
             result = self.graph.optimize(only=self.graph.within(self._last_added, c.window_hops))
-        else:
+            if self._unsettled_loops(result.poses):
+                result = None
+            else:
+                self._open_loops = []
+        if result is None:
             result = self.graph.optimize()
-            self._needs_full_solve = False
+            self._open_loops = []
         self.db.update_poses(result.poses)
         return result
+
+    def _unsettled_loops(self, poses: dict[int, FloatArray]) -> bool:
+        cfg = self.config.loops
+        for i, j, T_measured in self._open_loops:
+            if i in poses and j in poses:
+                dt, dr = pose_error(T_measured, np.linalg.inv(poses[i]) @ poses[j])
+                if dr > cfg.settled_deg or dt > cfg.settled_m:
+                    log.debug("loop %d-%d unsettled by the window (%.2f deg / %.1f mm): full solve", i, j, dr,
+                              1000 * dt)
+                    return True
+        return False
 
     def relocalize(self, frame: View | KeyframeLike) -> RelocalizationResult | None:
         """The object's pose in ``frame`` from the database alone, or None (see :mod:`.relocalization`)."""
