@@ -35,6 +35,15 @@ def _moved(T: np.ndarray, rot_deg: float, trans_m: float, rng: np.random.Generat
     return D @ T
 
 
+def _rendered_pair(mesh, pose_a, pose_b):
+    """Two rendered views and their keyframe clouds (both must have one)."""
+    a, b = render_real(mesh, pose_a), render_real(mesh, pose_b)
+    cloud_a, cloud_b = keyframe_cloud(a), keyframe_cloud(b)
+    assert cloud_a is not None
+    assert cloud_b is not None
+    return a, b, cloud_a, cloud_b
+
+
 def _errors(poses, gt, ids):
     e = np.array([pose_error(poses[i], gt[i]) for i in ids])
     return e[:, 0].mean(), e[:, 1].mean()
@@ -133,12 +142,8 @@ def test_prior_views_anchor_a_real_keyframe_and_carry_their_certainty() -> None:
 
 
 def test_icp_edges_are_refused_for_gross_errors_and_degenerate_overlap() -> None:
-    mesh = bumpy_blob(seed=6)
-    a = render_real(mesh, camera_pose(0.0, 30.0, 0.4))
-    b = render_real(mesh, camera_pose(30.0, 35.0, 0.42))
-    cloud_a, cloud_b = keyframe_cloud(a), keyframe_cloud(b)
-    assert cloud_a is not None
-    assert cloud_b is not None
+    a, b, cloud_a, cloud_b = _rendered_pair(bumpy_blob(seed=6), camera_pose(0.0, 30.0, 0.4),
+                                            camera_pose(30.0, 35.0, 0.42))
     good = icp_edge(0, cloud_a, a.T_object_camera, 1, cloud_b, b.T_object_camera)
     assert good.edge is not None, good.reason
     # the pairs are on the same surface: point-to-plane residuals at the true poses are tiny
@@ -152,12 +157,8 @@ def test_icp_edges_are_refused_for_gross_errors_and_degenerate_overlap() -> None
     bad = icp_edge(0, cloud_a, a.T_object_camera, 1, cloud_b, off)
     assert bad.edge is None
     # one face of a box seen head-on: a plane slides on a plane, the edge would constrain 3 of 6 directions
-    box = textured_box(seed=6)
-    face_a = render_real(box, camera_pose(0.0, 0.0, 0.12))
-    face_b = render_real(box, camera_pose(3.0, 2.0, 0.12))
-    fa, fb = keyframe_cloud(face_a), keyframe_cloud(face_b)
-    assert fa is not None
-    assert fb is not None
+    face_a, face_b, fa, fb = _rendered_pair(textured_box(seed=6), camera_pose(0.0, 0.0, 0.12),
+                                            camera_pose(3.0, 2.0, 0.12))
     flat = icp_edge(0, fa, face_a.T_object_camera, 1, fb, face_b.T_object_camera)
     assert flat.edge is None
     assert "degenerate" in flat.reason
