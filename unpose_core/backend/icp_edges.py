@@ -40,8 +40,9 @@ class IcpEdgeConfig:
     """When and how keyframes are joined by ICP."""
 
     enabled: bool = False
-    """Off by default: on LM-O (N = 16, setting "estimated", 6 seeds) the edges changed single objects
-    by up to 3 ADD points either way and the mean not at all (README, "Geometric edges")."""
+    """Off by default: on LM-O (N = 16, setting "estimated", per-frame, 6 seeds) they lowered the mean
+    ADD AUC by 3.3, and with known reference poses they pull correct references off (README,
+    "Geometric pose-graph edges")."""
     neighbours: int = 3
     """ICP edges from a new keyframe to this many keyframes (real or prior) closest in viewing direction."""
     to_prior_views: bool = True
@@ -167,14 +168,19 @@ def model_edge(keyframe_id: int, cloud: KeyframeCloud, T_object_camera: FloatArr
     ok = np.isfinite(dist)
     if ok.sum() < max(30, cfg.min_overlap * len(cloud) * 0.5):
         return None
-    src, tgt = np.nonzero(ok)[0], idx[ok]
-    if len(src) > cfg.max_pairs:
-        keep = np.linspace(0, len(src) - 1, cfg.max_pairs).round().astype(np.int64)
-        src, tgt = src[keep], tgt[keep]
+    src, tgt = _spread(np.nonzero(ok)[0], idx[ok], cfg.max_pairs)
     trust = np.ones(len(tgt)) if model_weights is None else np.asarray(model_weights, np.float64)[tgt]
     return Edge(MODEL_NODE, keyframe_id, model_points[tgt], cloud.points[src], np.ones(len(src)),
                 trust * cloud.certainty[src], np.asarray(T_object_camera, np.float64), kind="icp",
                 normals_i=model_normals[tgt])
+
+
+def _spread(src: IntArray, tgt: IntArray, max_pairs: int) -> tuple[IntArray, IntArray]:
+    """At most ``max_pairs`` of the pairs, evenly spread over them (deterministic)."""
+    if len(src) <= max_pairs:
+        return src, tgt
+    keep = np.linspace(0, len(src) - 1, max_pairs).round().astype(np.int64)
+    return src[keep], tgt[keep]
 
 
 def _information_ratio(X: FloatArray, n: FloatArray) -> float:
@@ -239,10 +245,7 @@ def icp_edge(i: int, cloud_i: KeyframeCloud, T_object_i: FloatArray, j: int, clo
     why, overlap, dr, dt = _refusal(cloud_i, cloud_j, T, T_init, pairs, rmse, cfg)
     if why is not None:
         return IcpFitReport(None, why, overlap, rmse, dr, dt)
-    src, tgt = pairs[:, 0], pairs[:, 1]
-    if len(src) > cfg.max_pairs:  # even spread over the overlap, deterministic
-        keep = np.linspace(0, len(src) - 1, cfg.max_pairs).round().astype(np.int64)
-        src, tgt = src[keep], tgt[keep]
+    src, tgt = _spread(pairs[:, 0], pairs[:, 1], cfg.max_pairs)
     certainty = cloud_i.certainty[tgt] * cloud_j.certainty[src]
     edge = Edge(i, j, cloud_i.points[tgt], cloud_j.points[src], np.ones(len(src)), certainty, T, kind="icp",
                 normals_i=cloud_i.normals[tgt])

@@ -39,7 +39,7 @@ import gtsam
 import numpy as np
 
 from unpose_core.backend.errors import BackendError
-from unpose_core.backend.residuals import huber_rho, huber_weight, whitened
+from unpose_core.backend.residuals import huber_rho, huber_weight, residuals, whitened
 
 if TYPE_CHECKING:
     from collections.abc import Collection
@@ -256,12 +256,7 @@ class PoseGraph:
     @staticmethod
     def _residuals(p: _Prepared, poses: dict[int, FloatArray]) -> FloatArray:
         """(M, 3) point residuals, or (M, 1) point-to-plane ones."""
-        Ti, Tj = poses[p.edge.i], poses[p.edge.j]
-        r = (p.X_i @ Ti[:3, :3].T + Ti[:3, 3]) - (p.X_j @ Tj[:3, :3].T + Tj[:3, 3])
-        if p.n_i is None:
-            return r
-        plane: FloatArray = np.einsum("mk,mk->m", p.n_i @ Ti[:3, :3].T, r)[:, None]
-        return plane
+        return residuals(p.X_i, p.X_j, p.n_i, poses[p.edge.i], poses[p.edge.j])
 
     def _cost(self, prepared: list[_Prepared], poses: dict[int, FloatArray]) -> tuple[float, float, int]:
         """Robust cost, RMS residual (m) and residual count."""

@@ -43,6 +43,23 @@ def plane_jacobians(Ri: FloatArray, Rj: FloatArray, Xi: FloatArray, Xj: FloatArr
     return Ji, Jj
 
 
+def residuals(X_i: FloatArray, X_j: FloatArray, n_i: FloatArray | None, Ti: FloatArray, Tj: FloatArray,
+              ) -> FloatArray:
+    """(M, 3) point residuals ``T_i X_i - T_j X_j``, or with normals ``n_i`` (M, 1) point-to-plane ones."""
+    a = _difference(X_i, X_j, Ti, Tj)
+    return a if n_i is None else _along(n_i, Ti, a)[:, None]
+
+
+def _difference(X_i: FloatArray, X_j: FloatArray, Ti: FloatArray, Tj: FloatArray) -> FloatArray:
+    d: FloatArray = (X_i @ Ti[:3, :3].T + Ti[:3, 3]) - (X_j @ Tj[:3, :3].T + Tj[:3, 3])
+    return d
+
+
+def _along(n_i: FloatArray, Ti: FloatArray, a: FloatArray) -> FloatArray:
+    r: FloatArray = np.einsum("mk,mk->m", n_i @ Ti[:3, :3].T, a)
+    return r
+
+
 def whitened(X_i: FloatArray, X_j: FloatArray, n_i: FloatArray | None, Ti: FloatArray, Tj: FloatArray,
              s: FloatArray, *, jacobians: bool) -> tuple[FloatArray, FloatArray | None, FloatArray | None]:
     """An edge's residuals times ``s`` (flat) and, when asked, their Jacobians for nodes i and j.
@@ -50,9 +67,9 @@ def whitened(X_i: FloatArray, X_j: FloatArray, n_i: FloatArray | None, Ti: Float
     Point residuals ``T_i X_i - T_j X_j`` (3 per match), or with normals ``n_i`` (camera i) the
     point-to-plane ``(R_i n_i) . (T_i X_i - T_j X_j)`` (1 per match).
     """
-    a = (X_i @ Ti[:3, :3].T + Ti[:3, 3]) - (X_j @ Tj[:3, :3].T + Tj[:3, 3])
+    a = _difference(X_i, X_j, Ti, Tj)
     if n_i is not None:
-        r: FloatArray = np.einsum("mk,mk->m", n_i @ Ti[:3, :3].T, a) * s
+        r = _along(n_i, Ti, a) * s
         if not jacobians:
             return r, None, None
         Ji, Jj = plane_jacobians(Ti[:3, :3], Tj[:3, :3], X_i, X_j, n_i, a)

@@ -76,8 +76,9 @@ class GuessPriorConfig:
     """
 
     enabled: bool = False
-    """Off by default: the benchmark's odometry drifts (1 deg and 1 cm per 10 frames), and holding
-    references to it placed LM-O's worse than tracking does (README, Evaluation)."""
+    """Off by default: with the geometric edges it gained 1.0 ADD AUC on LM-O at N = 16 (setting
+    "estimated", per-frame, 6 seeds; within their spread) and lost 2.8 at N = 8 (README, "Geometric
+    pose-graph edges"); the benchmark's odometry drifts about 1 deg and 1 cm per 10 frames."""
     rotation_sigma_deg: float = 2.0
     translation_sigma_m: float = 0.01
 
@@ -102,8 +103,8 @@ class BackendConfig:
     window_after: int = 40
     """Above this many keyframes (prior views included), the solve after a new keyframe refines only
     its neighbourhood (``window_hops``) and holds the rest: the cost of a full re-solve grows with the
-    graph (0.8 s at 100 keyframes) while a new view moves little beyond its neighbours. A new loop
-    edge always gets a full solve, since closing a loop must move the whole loop. 0: always full."""
+    graph (0.57 s at 100 keyframes) while a new view moves little beyond its neighbours. A loop the
+    window cannot settle (:attr:`LoopConfig.settled_deg`) gets a full solve. 0: always full."""
     window_hops: int = 2
     """Edges from the new keyframe to the edge of its window."""
 
@@ -313,17 +314,14 @@ class Backend:
         spread over the loop: :attr:`LoopConfig.settled_deg`), or when ``full`` asks for one.
         """
         c = self.config
-        local = (not full and self._last_added is not None and 0 < c.window_after < len(self.graph.poses))
         result = None
-        if local and self._last_added is not None:
+        if not full and self._last_added is not None and 0 < c.window_after < len(self.graph.poses):
             result = self.graph.optimize(only=self.graph.within(self._last_added, c.window_hops))
             if self._unsettled_loops(result.poses):
                 result = None
-            else:
-                self._open_loops = []
         if result is None:
             result = self.graph.optimize()
-            self._open_loops = []
+        self._open_loops = []
         self.db.update_poses(result.poses)
         return result
 
