@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from unpose_core.backend import BackendConfig, GuessPriorConfig
 from unpose_core.backend.icp_edges import MODEL_NODE, IcpEdgeConfig
@@ -85,6 +86,32 @@ def test_verification_accepts_a_good_view_and_rejects_a_flipped_symmetric_pose()
     assert not verdict.accepted
     assert verdict.reason == "colour", verdict
     assert verdict.explained_share > 0.9  # geometry alone would have passed it
+
+
+def test_an_independent_guess_vouches_for_a_view_whose_colours_changed_but_not_for_a_flip() -> None:
+    """A view under other light fails the colour check alone; a guess near its pose vouches for it, not for a flip."""
+    mesh = two_tone_box()
+    points, colors = mesh.sample_surface(20_000, seed=1)
+    model = ObjectModel.from_points(points, colors, max_points=6000)
+    model = replace(model, weights=np.ones(len(model.points)))
+    tree = cKDTree(model.points)
+    cfg = SessionConfig().verification
+    T = orbit_keyframes(mesh, 4, turns=0.5, elevation_deg=(30.0, 30.0))[1].T_object_camera
+    kf = as_keyframe(render_real(mesh, T))
+    darker = replace(kf, color=(kf.color // 2).astype(np.uint8))  # one stop darker: every face's bright channel is off
+    plain = KeyframeCandidate(1, candidate_keyframe_id(1), 1, darker)
+    assert verify_candidate(plain, model, tree, cfg).reason == "colour"
+    turn = np.eye(4)
+    turn[:3, :3] = Rotation.from_rotvec(np.deg2rad([0.0, 3.0, 0.0])).as_matrix()
+    vouched = replace(plain, T_object_camera_guess=T @ turn)  # odometry 3 deg off
+    verdict = verify_candidate(vouched, model, tree, cfg)
+    assert verdict.accepted, verdict
+    assert verdict.colour_agreement < cfg.min_colour_agreement  # measured, not vouched for by the check
+    # The right colours at the flipped pose, with the guess at the true one: 180 deg from it, so checked.
+    flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+    flipped = KeyframeCandidate(1, candidate_keyframe_id(2), 2, replace(kf, T_object_camera=flip @ T),
+                                T_object_camera_guess=T)
+    assert verify_candidate(flipped, model, tree, cfg).reason == "colour"
 
 
 def test_verification_rejects_far_poses_and_re_registrations_away_from_the_guess() -> None:

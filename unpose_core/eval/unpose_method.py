@@ -84,7 +84,8 @@ class UnposeMethod:
             o = ref.observation
             if ref.T_object_camera is not None:
                 T_ours_c = np.linalg.inv(self.T_gt_ours) @ ref.T_object_camera
-                verdict = self.session.add_keyframe(o.frame, o.mask, invert(T_ours_c))
+                # A known pose is its own independent guess, as the graph's exact TF pose is (TrackingStage.at_pose).
+                verdict = self.session.add_keyframe(o.frame, o.mask, invert(T_ours_c), guess=invert(T_ours_c))
             else:
                 if ref.odometry_T_ref0_camera is not None and self.session.tracking.T_world_object is None:
                     # the odometry's world is the first camera

@@ -61,8 +61,10 @@ class VerificationConfig:
     colour_window_px: int = 3
     min_colour_agreement: float = 0.5
     """... and at least this share of the measured points the candidate sees must agree (a flipped pose of a
-    geometrically symmetric object whose sides differ fails here; LM-O known-pose references measured
-    0.64-1.0, so the check only catches a gross mismatch; sides that look alike pass whichever way round)."""
+    geometrically symmetric object whose sides differ fails here; sides that look alike pass whichever way
+    round). Only where no independent guess vouches for the rotation: LM-O's eggbox at its ground-truth
+    poses measured 0.27-0.49 in 5 of its 16 references (the other 11: 0.54-1.0). Fusing them moved its
+    N = 16 ADD AUC within the seeds' spread (6 seeds: known 76.8 -> 78.9, estimated 65.2 -> 65.3)."""
     min_colour_points: int = 50
     """Fewer measured model points in view than this: the colour check abstains."""
     max_guess_deviation_m: float = 0.03

@@ -6,7 +6,11 @@ what the model already knows:
 2. geometry: most of its observed points lie on the posed model (``geometry``);
 3. colour: the model surface that real keyframes measured, where the candidate sees it, has the
    candidate's colours (``colour``); a confidently flipped pose of a geometrically symmetric object
-   passes 2 but fails here, because its texture lands on the wrong side;
+   passes 2 but fails here, because its texture lands on the wrong side. The check abstains where an
+   independent guess (odometry, TF, a known pose) vouches for the rotation, the candidate turned less
+   than ``max_guess_deviation_deg`` from it: a flip is then excluded, and a surface whose colour
+   changes with the view (LM-O's eggbox: 27-49 % of its measured points agreed at the ground-truth
+   pose) must not keep a right view out;
 4. consistency with an independent guess: a pose that only re-registration found, far from the
    odometry / TF guess, is another solution, not this view (``guess_deviation``).
 """
@@ -74,9 +78,10 @@ def verify_candidate(candidate: KeyframeCandidate, model: ObjectModel, tree: cKD
     if explained < cfg.min_explained_share:
         return Verdict(False, "geometry", explained)
     agreement, count = colour_agreement(candidate, model, cfg.colour_tolerance, window_px=cfg.colour_window_px)
-    if count >= cfg.min_colour_points and agreement < cfg.min_colour_agreement:
-        return Verdict(False, "colour", explained, agreement)
     guess = candidate.T_object_camera_guess
+    vouched = guess is not None and rotation_angle_deg(T[:3, :3], guess[:3, :3]) <= cfg.max_guess_deviation_deg
+    if not vouched and count >= cfg.min_colour_points and agreement < cfg.min_colour_agreement:
+        return Verdict(False, "colour", explained, agreement)
     if candidate.registered and guess is not None and deviates_from_guess(
             T, guess, cfg.max_guess_deviation_m, cfg.max_guess_deviation_deg):
         return Verdict(False, "guess_deviation", explained, agreement)
