@@ -66,15 +66,20 @@ def two_tone_box() -> TexturedMesh:
     return replace(MESH, texture=atlas)
 
 
-def test_verification_accepts_a_good_view_and_rejects_a_flipped_symmetric_pose() -> None:
+def two_tone_view() -> tuple[ObjectModel, cKDTree, np.ndarray, Keyframe]:
+    """The two-tone box's measured model, its k-d tree, a camera pose and the view rendered there."""
     mesh = two_tone_box()
     points, colors = mesh.sample_surface(20_000, seed=1)
     model = ObjectModel.from_points(points, colors, max_points=6000)
     model = replace(model, weights=np.ones(len(model.points)))
-    tree = cKDTree(model.points)
-    cfg = SessionConfig().verification
     T = orbit_keyframes(mesh, 4, turns=0.5, elevation_deg=(30.0, 30.0))[1].T_object_camera
-    good = KeyframeCandidate(1, candidate_keyframe_id(1), 1, as_keyframe(render_real(mesh, T)))
+    return model, cKDTree(model.points), T, as_keyframe(render_real(mesh, T))
+
+
+def test_verification_accepts_a_good_view_and_rejects_a_flipped_symmetric_pose() -> None:
+    model, tree, T, kf = two_tone_view()
+    cfg = SessionConfig().verification
+    good = KeyframeCandidate(1, candidate_keyframe_id(1), 1, kf)
     verdict = verify_candidate(good, model, tree, cfg)
     assert verdict.accepted, verdict
     assert verdict.colour_agreement > 0.8
@@ -90,14 +95,8 @@ def test_verification_accepts_a_good_view_and_rejects_a_flipped_symmetric_pose()
 
 def test_an_independent_guess_vouches_for_a_view_whose_colours_changed_but_not_for_a_flip() -> None:
     """A view under other light fails the colour check alone; a guess near its pose vouches for it, not for a flip."""
-    mesh = two_tone_box()
-    points, colors = mesh.sample_surface(20_000, seed=1)
-    model = ObjectModel.from_points(points, colors, max_points=6000)
-    model = replace(model, weights=np.ones(len(model.points)))
-    tree = cKDTree(model.points)
+    model, tree, T, kf = two_tone_view()
     cfg = SessionConfig().verification
-    T = orbit_keyframes(mesh, 4, turns=0.5, elevation_deg=(30.0, 30.0))[1].T_object_camera
-    kf = as_keyframe(render_real(mesh, T))
     darker = replace(kf, color=(kf.color // 2).astype(np.uint8))  # one stop darker: every face's bright channel is off
     plain = KeyframeCandidate(1, candidate_keyframe_id(1), 1, darker)
     assert verify_candidate(plain, model, tree, cfg).reason == "colour"
@@ -106,7 +105,7 @@ def test_an_independent_guess_vouches_for_a_view_whose_colours_changed_but_not_f
     vouched = replace(plain, T_object_camera_guess=T @ turn)  # odometry 3 deg off
     verdict = verify_candidate(vouched, model, tree, cfg)
     assert verdict.accepted, verdict
-    assert verdict.colour_agreement < cfg.min_colour_agreement  # measured, not vouched for by the check
+    assert verdict.colour_agreement < cfg.min_colour_agreement  # the colours still disagree: the guess let it in
     # The right colours at the flipped pose, with the guess at the true one: 180 deg from it, so checked.
     flip = np.diag([-1.0, -1.0, 1.0, 1.0])
     flipped = KeyframeCandidate(1, candidate_keyframe_id(2), 2, replace(kf, T_object_camera=flip @ T),
