@@ -79,7 +79,8 @@ def verify_candidate(candidate: KeyframeCandidate, model: ObjectModel, tree: cKD
         return Verdict(False, "geometry", explained)
     agreement, count = colour_agreement(candidate, model, cfg.colour_tolerance, window_px=cfg.colour_window_px)
     guess = candidate.T_object_camera_guess
-    vouched = guess is not None and rotation_angle_deg(T[:3, :3], guess[:3, :3]) <= cfg.max_guess_deviation_deg
+    # Rotation only: a drifting odometry's position is worse than its rotation (the flip is a turn).
+    vouched = guess is not None and not deviates_from_guess(T, guess, np.inf, cfg.max_guess_deviation_deg)
     if not vouched and count >= cfg.min_colour_points and agreement < cfg.min_colour_agreement:
         return Verdict(False, "colour", explained, agreement)
     if candidate.registered and guess is not None and deviates_from_guess(
