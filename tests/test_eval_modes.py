@@ -4,30 +4,38 @@ from the model alone; the baseline's reference veto is unpose's."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 from test_eval_protocol import SMALL, coloured_box
 
+from unpose_core.config_overrides import apply_overrides
 from unpose_core.eval import baseline as baseline_module
 from unpose_core.eval import bench
 from unpose_core.eval.baseline import BaselineConfig, ObservedPointsBaseline
 from unpose_core.eval.bench import BenchConfig, run_bench
 from unpose_core.eval.methods import PoseResult, Reconstruction
-from unpose_core.eval.protocol import ObjectSequence, reference_views, select_references, select_test_frames
+from unpose_core.eval.protocol import (
+    ObjectSequence,
+    noisy_odometry,
+    reference_views,
+    select_references,
+    select_test_frames,
+)
 from unpose_core.eval.unpose_method import UnposeMethod, UnposeMethodConfig
 from unpose_core.io.bop import BopScene
 from unpose_core.pipeline.verification import deviates_from_guess
 from unpose_core.sim.sequence import SequenceConfig, write_sequence
-from unpose_core.tracking import TrackingState, TrackResult
+from unpose_core.tracking import Tracker, TrackingState, TrackResult
 
 if TYPE_CHECKING:
     from collections.abc import Sequence
     from pathlib import Path
 
     from unpose_core.eval.protocol import EstimationMode, Observation, ReferenceView
+    from unpose_core.interfaces import RgbdFrame
 
 
 @pytest.fixture(scope="module")
@@ -130,6 +138,26 @@ def test_unpose_method_registers_per_frame_and_tracks_from_a_reset_tracker(synth
     method.estimate(obs, mode="tracking", restart=True)
     method.estimate(obs, mode="tracking")
     assert log.calls == ["reset True", "track", "track"]  # reset to no pose, then tracked
+
+
+def test_unpose_method_holds_each_estimated_reference_as_far_as_its_odometry_drifted(
+        synthetic: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    scene = BopScene(synthetic / "test" / "000001")
+    seq = ObjectSequence(scene, scene.object_ids[0])
+    views = reference_views(seq, select_references(seq, 3), "estimated", noisy_odometry(seq, seed=0))
+    seen: dict[int, float | None] = {}
+    track = Tracker.track
+
+    def spy(self: Tracker, frame: RgbdFrame, mask: np.ndarray, **kwargs: Any) -> TrackResult:
+        seen[frame.stamp_ns] = kwargs.get("guess_rotation_sigma_deg")
+        return track(self, frame, mask, **kwargs)
+
+    monkeypatch.setattr(Tracker, "track", spy)
+    cfg = apply_overrides(UnposeMethodConfig(), ("session.init_iterations=15", "session.keyframe_iterations=8"))
+    UnposeMethod("unpose", 0, cfg).reconstruct(views)
+    # Each later reference reaches the tracker with its own sigma (through session and tracking stage).
+    assert seen == {v.observation.im_id: v.odometry_rotation_sigma_deg for v in views[1:]}
+    assert all(s is not None and s > 0 for s in seen.values())
 
 
 def test_baseline_per_frame_ignores_its_previous_estimate_and_tracking_uses_it(synthetic: Path) -> None:

@@ -12,11 +12,13 @@ from unpose_core._open3d import o3d
 from unpose_core.eval.bench import BenchConfig, main, run_bench
 from unpose_core.eval.protocol import (
     ObjectSequence,
+    OdometryNoise,
     noisy_odometry,
     reference_views,
     select_references,
     select_test_frames,
 )
+from unpose_core.geometry.pointcloud import rotation_angle_deg
 from unpose_core.interfaces import CameraIntrinsics
 from unpose_core.io.bop import BopScene, load_models_info
 from unpose_core.io.errors import DatasetError
@@ -90,6 +92,28 @@ def test_estimated_setting_hides_all_but_the_first_pose_and_odometry_drifts(synt
     assert 0 < err < 0.05  # drift is there, and small
     known = reference_views(seq, refs, "known")
     assert all(v.T_object_camera is not None for v in known)
+    assert all(v.odometry_rotation_sigma_deg is None for v in known)  # no odometry, no drift to expect
+
+
+def test_each_reference_carries_the_rotation_error_its_odometry_drifted_by(synthetic: Path) -> None:
+    scene = BopScene(synthetic / "test" / "000001")
+    seq = ObjectSequence(scene, scene.object_ids[0])
+    refs = select_references(seq, 3)
+    noise = OdometryNoise(rot_deg_per_10=2.0)
+    views = reference_views(seq, refs, "estimated", noisy_odometry(seq, seed=1, noise=noise), noise)
+    steps = [seq.image_ids.index(r) - seq.image_ids.index(refs[0]) for r in refs]
+    assert steps[1] > 0
+    np.testing.assert_allclose([v.odometry_rotation_sigma_deg for v in views], [2.0 * np.sqrt(k / 10) for k in steps])
+
+    # The stated sigma is the walk's RMS angle: over many seeds the drift's angles match it.
+    angles = []
+    for seed in range(200):
+        odo = noisy_odometry(seq, seed=seed, noise=noise)
+        drift = np.linalg.inv(odo[refs[0]]) @ odo[refs[-1]]
+        true = seq.gt[refs[0]].T_camera_object @ np.linalg.inv(seq.gt[refs[-1]].T_camera_object)
+        angles.append(rotation_angle_deg(drift[:3, :3], true[:3, :3]))
+    rms = float(np.sqrt(np.mean(np.square(angles))))
+    assert rms == pytest.approx(views[-1].odometry_rotation_sigma_deg, rel=0.15)
 
 
 def test_unknown_object_lists_present_ids(synthetic: Path) -> None:

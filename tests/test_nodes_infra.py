@@ -259,3 +259,17 @@ def test_looped_replay_restamps_every_pass_after_the_last() -> None:
     assert out[3][2] == [("a", 300)]
     assert loop_shifts(groups, 3) == [0, 300, 600]  # the ground truth of every pass moves with it
     assert [g[0] for g in out[3:6]] == [100 + 300, 200 + 300, 300 + 300]
+
+
+def test_the_tracking_nodes_tf_rotation_sigma_changes_at_run_time_and_refuses_a_non_finite_value(
+        context: Context) -> None:
+    node = node_class("tracking")(context=context)
+    try:
+        assert node.tf_rotation_sigma_deg < 0  # not held unless asked
+        assert node.set_parameters([Parameter("tf_rotation_sigma_deg", Parameter.Type.DOUBLE, 0.7)])[0].successful
+        assert node.tf_rotation_sigma_deg == 0.7
+        assert not node.set_parameters([Parameter("tf_rotation_sigma_deg", Parameter.Type.DOUBLE,
+                                                  float("nan"))])[0].successful
+        assert node.tf_rotation_sigma_deg == 0.7  # the refused value changed nothing
+    finally:
+        node.destroy_node()

@@ -76,6 +76,37 @@ def test_the_tracker_places_a_view_from_a_drifted_guess(mesh: TexturedMesh, mode
     assert plain.track(frame, mask, guess=guess).registered
 
 
+@pytest.mark.parametrize("seed", [5, 7])
+def test_a_guess_held_as_far_as_it_may_be_off_keeps_a_distorted_model_from_turning_the_view(
+        mesh: TexturedMesh, seed: int) -> None:  # noqa: F811
+    """A young model whose shape is off lets ICP turn a view by degrees; the guess's rotation, held as a prior
+    as wide as its expected error, keeps the view where the guess says (LM-O: references 4-8 deg off from
+    odometry 1-2 deg off, and the model fused from them turned as a whole)."""
+    pts, cols = mesh.sample_surface(30_000, seed=0)
+    sheared = ObjectModel.from_points(pts + np.outer(pts[:, 0], [0.0, 0.08, 0.0]), cols)  # one arm bent 4.6 deg
+    T_true = random_pose(seed)
+    frame, mask = view(mesh, T_true)
+    guess = drifted(T_true, (0.004, -0.003, 0.002), 0.0, seed=seed)  # the guess's rotation is right
+
+    free = TrackerConfig().setup(sheared).track(frame, mask, guess=guess)
+    assert free.state == TrackingState.OK
+    assert pose_error(free.T_camera_object, T_true)[1] > 3.5  # ICP followed the bent arm
+
+    tracker = TrackerConfig().setup(sheared)
+    held = tracker.track(frame, mask, guess=guess, guess_rotation_sigma_deg=0.5)
+    assert held.state == TrackingState.OK
+    t_mm, r_deg = pose_error(held.T_camera_object, T_true)
+    assert r_deg < 1.0 and t_mm < 3.0
+    np.testing.assert_array_equal(tracker.T_camera_object, held.T_camera_object)  # tracking goes on from it
+    assert held.inlier_ratio != free.inlier_ratio  # the health reported is the held pose's
+
+    # A guess that may be far off leaves ICP's rotation as it was; 0 is held at the configured floor.
+    loose = TrackerConfig().setup(sheared).track(frame, mask, guess=guess, guess_rotation_sigma_deg=20.0)
+    assert pose_error(loose.T_camera_object, T_true)[1] > 3.5
+    floor = TrackerConfig().setup(sheared).track(frame, mask, guess=guess, guess_rotation_sigma_deg=0.0)
+    np.testing.assert_allclose(floor.T_camera_object, held.T_camera_object, atol=1e-9)
+
+
 def test_a_guess_icp_can_refine_costs_no_guided_fit_and_only_one_it_cannot_is_fitted(
         mesh: TexturedMesh, model: ObjectModel, monkeypatch: pytest.MonkeyPatch) -> None:  # noqa: F811
     """Tracking with a good TF guess every frame costs ICP's milliseconds, not a guided fit per frame."""

@@ -7,7 +7,8 @@ graph as separate processes, in lockstep so that the result is deterministic:
    initialises the object, mapping builds the model, the backend starts its graph; the driver waits
    until tracking holds the model.
 3. Each further reference: its camera pose goes on ``/tf`` (known poses: exact, ``tf_camera_poses:
-   exact``; estimated with odometry: the odometry, ``guess``), a ``unpose/capture_keyframe`` request
+   exact``; estimated with odometry: the odometry, ``guess``, its expected drift as the tracking node's
+   ``tf_rotation_sigma_deg``), a ``unpose/capture_keyframe`` request
    for its stamp, then the frame; the driver waits for the backend's verdict and, when accepted,
    for the new model to reach tracking.
 4. ``unpose/refine_models`` runs the final pass; the completed cloud and the keyframe poses are read (in
@@ -162,19 +163,26 @@ class GraphDriver(Node):
         self.tf_pub.publish(TFMessage(transforms=[cv.transform_stamped_from_matrix(T_world_camera, stamp_ns, WORLD,
                                                                                      CAMERA)]))
 
-    def set_estimation(self, mode: str, timeout_s: float = 30.0) -> None:
+    def set_estimation(self, mode: str) -> None:
         """Switch the tracking node's ``estimation`` parameter."""
+        self._set_parameter("estimation", ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=mode))
+
+    def set_tf_rotation_sigma(self, sigma_deg: float) -> None:
+        """Set the tracking node's ``tf_rotation_sigma_deg`` (a reference's odometry drift; < 0 = not held)."""
+        self._set_parameter("tf_rotation_sigma_deg",
+                            ParameterValue(type=ParameterType.PARAMETER_DOUBLE, double_value=float(sigma_deg)))
+
+    def _set_parameter(self, name: str, value: ParameterValue, timeout_s: float = 30.0) -> None:
+        """Set one parameter of the tracking node and wait until it is accepted."""
         if not self.params.wait_for_service(timeout_sec=timeout_s):
             msg = "through-graph bench: the tracking node's parameter service is not there"
             raise UnposeError(msg)
-        value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=mode)
-        future = self.params.call_async(SetParameters.Request(parameters=[ParameterMsg(name="estimation",
-                                                                                       value=value)]))
+        future = self.params.call_async(SetParameters.Request(parameters=[ParameterMsg(name=name, value=value)]))
         deadline = time.monotonic() + timeout_s
         while not future.done() and time.monotonic() < deadline:
             time.sleep(0.05)
         if not future.done() or not future.result().results[0].successful:
-            msg = f"through-graph bench: the tracking node refused estimation={mode}"
+            msg = f"through-graph bench: the tracking node refused {name}"
             raise UnposeError(msg)
 
 
@@ -324,6 +332,8 @@ class GraphMethod:
         if ref.T_object_camera is not None:
             d.publish_camera_pose(np.linalg.inv(T_gt_c0) @ ref.T_object_camera, stamp)
         elif ref.odometry_T_ref0_camera is not None:
+            sigma = ref.odometry_rotation_sigma_deg if self.cfg.hold_to_odometry_rotation else None
+            d.set_tf_rotation_sigma(-1.0 if sigma is None else sigma)  # as in process: held as far as it drifted
             d.publish_camera_pose(ref.odometry_T_ref0_camera, stamp)
         with d.cond:
             verdicts = d.counter("backend", "candidates.")

@@ -10,7 +10,8 @@ every other frame where it is visible enough:
    reconstructions and poses compare directly with the GT model.
 3. Setting "known": every reference's pose is given (from the ground truth). Setting "estimated":
    only the first is; the method estimates the others itself, optionally helped by noisy camera
-   odometry (a seeded random walk, about 1 cm and 1 deg per 10 frames) standing in for a SLAM system.
+   odometry (a seeded random walk, about 1 cm and 1 deg per 10 frames) standing in for a SLAM system,
+   with its expected rotation error, as a SLAM system's covariance would give it.
 4. Test frames: all non-reference frames where the object is > 10 % visible, in time order; each is
    estimated without its ground truth. Estimation "per-frame" (the headline, as BOP, FoundationPose
    and the UnPose paper report): each frame from the model alone, no earlier pose carried over.
@@ -62,6 +63,22 @@ class ReferenceView:
     """Pose of the camera in the object frame; None where the method must estimate it."""
     odometry_T_ref0_camera: FloatArray | None = None  # noqa: N815
     """Noisy camera motion from the first reference (setting 'estimated' with odometry), else None."""
+    odometry_rotation_sigma_deg: float | None = None
+    """The expected rotation error of ``odometry_T_ref0_camera`` (:meth:`OdometryNoise.rotation_sigma_deg`)."""
+
+
+@dataclass(frozen=True)
+class OdometryNoise:
+    """The drift of :func:`noisy_odometry`: a random walk whose spread grows as sqrt(frames)."""
+
+    trans_m_per_10: float = 0.01
+    """Translation error after 10 frames (RMS over the three axes together)."""
+    rot_deg_per_10: float = 1.0
+    """Rotation error after 10 frames (RMS angle)."""
+
+    def rotation_sigma_deg(self, frames: int) -> float:
+        """RMS rotation angle of the drift over ``frames`` frames."""
+        return float(self.rot_deg_per_10 * np.sqrt(max(frames, 0) / 10))
 
 
 class ObjectSequence:
@@ -127,17 +144,17 @@ def select_test_frames(seq: ObjectSequence, references: Sequence[int], min_visib
     return [i for i in seq.image_ids if i not in refs and seq.gt[i].visib_fract > min_visib]
 
 
-def noisy_odometry(seq: ObjectSequence, seed: int = 0, trans_m_per_10: float = 0.01,
-                   rot_deg_per_10: float = 1.0) -> dict[int, FloatArray]:
+def noisy_odometry(seq: ObjectSequence, seed: int = 0, noise: OdometryNoise | None = None) -> dict[int, FloatArray]:
     """Drifting camera odometry ``T_first_camera`` for every frame, as a SLAM system would give.
 
     Frame-to-frame motion comes from the ground truth (the object is static) plus a random walk
-    whose spread grows as sqrt(frames): about ``trans_m_per_10`` and ``rot_deg_per_10`` after 10 frames.
+    whose spread grows as sqrt(frames) (``noise``; by default about 1 cm and 1 deg after 10 frames).
     """
+    noise = noise or OdometryNoise()
     rng = np.random.default_rng(seed)
     ids = seq.image_ids
-    sigma_t = trans_m_per_10 / np.sqrt(10) / np.sqrt(3)
-    sigma_r = np.deg2rad(rot_deg_per_10) / np.sqrt(10) / np.sqrt(3)
+    sigma_t = noise.trans_m_per_10 / np.sqrt(10) / np.sqrt(3)
+    sigma_r = np.deg2rad(noise.rot_deg_per_10) / np.sqrt(10) / np.sqrt(3)
     T_first = seq.gt[ids[0]].T_camera_object
     drift = np.eye(4)
     out = {}
@@ -152,13 +169,19 @@ def noisy_odometry(seq: ObjectSequence, seed: int = 0, trans_m_per_10: float = 0
 
 
 def reference_views(seq: ObjectSequence, references: Sequence[int], setting: Setting,
-                    odometry: dict[int, FloatArray] | None = None) -> list[ReferenceView]:
-    """Reference views as a method receives them in ``setting``."""
+                    odometry: dict[int, FloatArray] | None = None,
+                    noise: OdometryNoise | None = None) -> list[ReferenceView]:
+    """Reference views as a method receives them in ``setting`` (``noise``: what made ``odometry``)."""
+    noise = noise or OdometryNoise()
     views = []
     odo0 = None if odometry is None else np.linalg.inv(odometry[references[0]])
+    index = {im_id: k for k, im_id in enumerate(seq.image_ids)}  # the walk takes one step per frame
     for k, im_id in enumerate(references):
         known = setting == "known" or k == 0
         T_object_camera = invert(seq.gt[im_id].T_camera_object) if known else None
-        odo = None if odometry is None or odo0 is None else odo0 @ odometry[im_id]
-        views.append(ReferenceView(seq.observe(im_id), T_object_camera, odo))
+        odo = sigma = None
+        if odometry is not None and odo0 is not None:
+            odo = odo0 @ odometry[im_id]
+            sigma = noise.rotation_sigma_deg(abs(index[im_id] - index[references[0]]))
+        views.append(ReferenceView(seq.observe(im_id), T_object_camera, odo, sigma))
     return views

@@ -3,7 +3,8 @@
 reconstruct: the first reference initialises the session (prior -> alignment -> field -> mapping);
 each later reference is fused as a keyframe at its known pose, or, in setting "estimated", at the
 pose the tracker finds for it (from the odometry's guess when there is one: refined by ICP, or, where
-that is not healthy, fitted with the guess's rotation as a prior and its position from the cloud); in
+that is not healthy, fitted with the guess's rotation as a prior and its position from the cloud; then
+held near the guess's rotation as far as the odometry's expected drift allows); in
 setting "estimated" the GT frame is then tied to where the final model places the first reference.
 estimate: per-frame, a global registration and refinement from the model alone; tracking, the session's
 tracker, frame after frame from nothing but the model (it re-registers whenever tracking fails, which
@@ -40,6 +41,9 @@ class UnposeMethodConfig:
     session: SessionConfig = SessionConfig(auto_keyframes=False)  # noqa: RUF009
     final_iterations_per_keyframe: int = 4
     """Mapping steps per keyframe after the last reference."""
+    hold_to_odometry_rotation: bool = True
+    """Setting "estimated": a reference is held near the odometry's rotation, a prior as wide as the
+    odometry's expected drift (``ReferenceView.odometry_rotation_sigma_deg``; :meth:`Tracker.track`)."""
     tie_to_final_model: bool = True
     """Setting "estimated": tie the GT frame to the first reference as the final model places it (``frame_tie``)."""
     # The odometry veto of estimated references is the backend's verification (one rule for the graph and
@@ -90,8 +94,9 @@ class UnposeMethod:
                 if ref.odometry_T_ref0_camera is not None and self.session.tracking.T_world_object is None:
                     # the odometry's world is the first camera
                     self.session.tracking.anchor_world(np.eye(4))
+                sigma = ref.odometry_rotation_sigma_deg if self.cfg.hold_to_odometry_rotation else None
                 outcome = self.session.track_outcome(o.frame, o.mask, T_world_camera=ref.odometry_T_ref0_camera,
-                                                     force_keyframe=True)
+                                                     guess_rotation_sigma_deg=sigma, force_keyframe=True)
                 verdict = outcome.verdict  # type: ignore[assignment]  # None: not located
             log.info("reference %d: %s", o.im_id, "fused" if verdict is not None and verdict.accepted
                      else f"left out ({'not located' if verdict is None else verdict.reason})")

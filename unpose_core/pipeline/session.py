@@ -228,18 +228,20 @@ class ObjectSession:
         self._publish_model()
 
     def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *, add_keyframes: bool | None = None,
-              guess: FloatArray | None = None, T_world_camera: FloatArray | None = None) -> TrackResult:
+              guess: FloatArray | None = None, T_world_camera: FloatArray | None = None,
+              guess_rotation_sigma_deg: float | None = None) -> TrackResult:
         """Pose of the object in ``frame``; the policy's proposals are verified and fused.
 
         ``guess``: an independent ``T_camera_object``; ``T_world_camera``: the camera's odometry / TF pose,
-        from which the tracking stage makes the guess (:meth:`TrackingStage.world_guess`).
+        from which the tracking stage makes the guess (:meth:`TrackingStage.world_guess`);
+        ``guess_rotation_sigma_deg``: how far the guess's rotation may be off (:meth:`Tracker.track`).
         """
-        return self.track_outcome(frame, mask, add_keyframes=add_keyframes, guess=guess,
-                                  T_world_camera=T_world_camera).result
+        return self.track_outcome(frame, mask, add_keyframes=add_keyframes, guess=guess, T_world_camera=T_world_camera,
+                                  guess_rotation_sigma_deg=guess_rotation_sigma_deg).result
 
     def track_outcome(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *, add_keyframes: bool | None = None,
                       guess: FloatArray | None = None, T_world_camera: FloatArray | None = None,
-                      force_keyframe: bool = False) -> TrackOutcome:
+                      guess_rotation_sigma_deg: float | None = None, force_keyframe: bool = False) -> TrackOutcome:
         """:meth:`track` with the whole outcome (proposal, relocalization, the backend's verdict).
 
         ``force_keyframe`` proposes the frame whatever the policy says (the graph's ``capture_keyframe``);
@@ -249,6 +251,7 @@ class ObjectSession:
             msg = "initialize() must run before track()"
             raise SessionError(msg)
         outcome = self.tracking.track(frame, mask, guess=guess, T_world_camera=T_world_camera,
+                                      guess_rotation_sigma_deg=guess_rotation_sigma_deg,
                                       propose_keyframes=add_keyframes, force_keyframe=force_keyframe)
         if outcome.request is not None:
             answer = self.backend.relocalize(outcome.request)

@@ -257,13 +257,15 @@ class TrackingStage:
 
     # --- frames ------------------------------------------------------------------------------------
     def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *, guess: FloatArray | None = None,
-              T_world_camera: FloatArray | None = None, propose_keyframes: bool | None = None,
-              force_keyframe: bool = False, defer_registration: bool = False) -> TrackOutcome:
+              T_world_camera: FloatArray | None = None, guess_rotation_sigma_deg: float | None = None,
+              propose_keyframes: bool | None = None, force_keyframe: bool = False,
+              defer_registration: bool = False) -> TrackOutcome:
         """Step 2 and 4 for one frame; ``guess`` is an independent ``T_camera_object`` (odometry / TF).
 
         ``T_world_camera`` (the camera's odometry / TF pose) gives the guess (:meth:`world_guess`) when none
-        is given. ``defer_registration``: a frame that needs a global registration returns at once in state
-        RELOCALIZING; :meth:`relocate` runs it (a node does, beside the frame stream).
+        is given; ``guess_rotation_sigma_deg``, how far its rotation may be off, holds the pose near it
+        (:meth:`Tracker.track`). ``defer_registration``: a frame that needs a global registration returns at
+        once in state RELOCALIZING; :meth:`relocate` runs it (a node does, beside the frame stream).
         """
         tracker = self._require()
         if guess is None and T_world_camera is not None:
@@ -271,7 +273,8 @@ class TrackingStage:
         mask = self.clean(frame, mask)
         provisional = self.provisional is not None
         try:
-            result = tracker.track(frame, mask, guess=guess, register=not (defer_registration or provisional))
+            result = tracker.track(frame, mask, guess=guess, guess_rotation_sigma_deg=guess_rotation_sigma_deg,
+                                   register=not (defer_registration or provisional))
         except (TrackingError, ValueError, np.linalg.LinAlgError) as err:
             result = TrackResult(tracker.T_camera_object, TrackingState.LOST, 0.0, 0.0, float("inf"),
                                  reason=f"{type(err).__name__}: {err}")

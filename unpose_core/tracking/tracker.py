@@ -71,6 +71,9 @@ class TrackerConfig:
     guess_cone_deg: float = 10.0
     """ICP from an independent guess that turns it more than this is not accepted (the guided fit is next):
     on a box seen 50 deg round it slid 90 deg onto a geometrically equivalent face."""
+    min_guess_rotation_sigma_deg: float = 0.5
+    """Floor of :meth:`Tracker.track`'s ``guess_rotation_sigma_deg`` (the benchmark's odometry model gives
+    references a few frames from the first 0.3-0.5 deg; measured with this floor)."""
     min_guided_inlier_ratio: float = 0.3
     """Health (a) of a guided fit: the guess vouches for the rotation, so a young model that explains only
     part of a new side still places it (LM-O references at their true pose: 0.31-0.62; the backend's
@@ -172,8 +175,8 @@ class Tracker:
         return (inliers >= self.cfg.min_inlier_ratio
                 and discrepancy <= self.cfg.max_discrepancy_fraction * max(self.model.diameter, 1e-3))
 
-    def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *,
-              guess: FloatArray | None = None, register: bool = True) -> TrackResult:
+    def track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], *, guess: FloatArray | None = None,
+              guess_rotation_sigma_deg: float | None = None, register: bool = True) -> TrackResult:
         """Estimate the object's pose in ``frame`` given its instance ``mask``.
 
         ``guess``: an independent ``T_camera_object`` (odometry, forward kinematics) to start from, refined
@@ -181,10 +184,46 @@ class Tracker:
         prior (:mod:`unpose_core.tracking.guided`) before falling back to global registration (the guess
         among its candidates): a young model's registration lands far from a view's true pose.
 
+        ``guess_rotation_sigma_deg``: how far the guess's rotation may be off (odometry's drift since the
+        first view, an arm's hand-eye error). Given, the pose found is fitted once more with the guess's
+        rotation as a prior of that weight (:meth:`_held_near_guess`); None = ICP's rotation as it is.
+
         ``register=False``: where global registration would come next, return at once in state RELOCALIZING
         (the last pose kept) and leave it to :meth:`register` (a node runs it beside the frame stream).
         """
         t0 = time.perf_counter()
+        result, obs = self._track(frame, mask, guess, register, t0)
+        if guess is None or guess_rotation_sigma_deg is None or obs is None or result.state != TrackingState.OK:
+            return result
+        return self._held_near_guess(result, obs, np.asarray(guess, np.float64), guess_rotation_sigma_deg, t0)
+
+    def _held_near_guess(self, result: TrackResult, obs: ObjectObservation, guess: FloatArray, sigma_deg: float,
+                         t0: float) -> TrackResult:
+        """``result`` refitted from its position and the guess's rotation, that rotation a prior of ``sigma_deg``.
+
+        ICP against a young model turns a view by degrees where the guess is better (LM-O eggbox: first
+        references placed 4-8 deg off from guesses 1.3-1.9 deg off), and every model fused from such views
+        is turned as a whole (test frames 4-7 deg off). Kept only where still healthy.
+        """
+        assert result.T_camera_object is not None  # noqa: S101 - an OK result has a pose
+        start = np.array(result.T_camera_object, np.float64)
+        start[:3, :3] = guess[:3, :3]
+        cfg = replace(self.cfg.guided or GuidedFitConfig(),
+                      rotation_sigma_deg=max(sigma_deg, self.cfg.min_guess_rotation_sigma_deg))
+        T = fit_near_guess(self.icp, obs.points, start, cfg, from_cloud=False)
+        score, inliers, disc = self.health(obs, T)
+        if not self._healthy(inliers, disc):
+            log.debug("fit held near the guess not healthy (inliers %.2f): ICP's pose kept", inliers)
+            return result
+        self.T_camera_object = T
+        self._last_healthy = (T, self.frames)
+        cov = self.icp.covariance(obs.points[:: max(1, len(obs.points) // 1000)], T)
+        return replace(result, T_camera_object=T, score=score, inlier_ratio=inliers, discrepancy_m=disc,
+                       covariance=cov, seconds=time.perf_counter() - t0)
+
+    def _track(self, frame: RgbdFrame, mask: npt.NDArray[np.generic], guess: FloatArray | None, register: bool,
+               t0: float) -> tuple[TrackResult, ObjectObservation | None]:
+        """:meth:`track` without the hold near the guess; the frame's observation too (None: not visible)."""
         if guess is not None:
             self.reset(guess)
         self.frames += 1
@@ -197,7 +236,7 @@ class Tracker:
                 self.state = TrackingState.LOST
             self._T_prev = None
             return TrackResult(self.T_camera_object, self.state, 0.0, 0.0, float("inf"),
-                               seconds=time.perf_counter() - t0, reason=str(err))
+                               seconds=time.perf_counter() - t0, reason=str(err)), None
         self._last_points = obs.points
         pred = self.predict()  # the guess, when one is given
         if pred is not None and self.state == TrackingState.OK:
@@ -208,23 +247,23 @@ class Tracker:
             # A guess vouches for its rotation: ICP that slid far from it found another (symmetric) fit.
             kept = guess is None or rotation_angle_deg(T[:3, :3], np.asarray(guess)[:3, :3]) <= self.cfg.guess_cone_deg
             if kept and self._healthy(inliers, disc):
-                return self._accept(T, score, inliers, disc, registered=False, t0=t0)
+                return self._accept(T, score, inliers, disc, registered=False, t0=t0), obs
             log.debug("track check failed (inliers %.2f, discrepancy %.1f mm)", inliers, disc * 1e3)
             second = self._second_chance(obs, pred, t0) if guess is None and self.cfg.second_chance_icp else None
             if second is not None:
-                return second
+                return second, obs
         recovered = self._retrack(frame, mask, obs, t0) if guess is None else self._guided(obs, guess, t0)
         if recovered is not None:
-            return recovered
+            return recovered, obs
         if not register:
             self.state = TrackingState.RELOCALIZING
             self._T_prev = None
             return TrackResult(self.T_camera_object, TrackingState.RELOCALIZING, 0.0, 0.0, float("inf"),
-                               seconds=time.perf_counter() - t0, reason="registration deferred")
+                               seconds=time.perf_counter() - t0, reason="registration deferred"), obs
         # With an independent guess (odometry, TF) the guess, not an old view, says where to look, and a
         # registration far from it is vetoed before fusion; a recalled pose would pass as tracked.
         return self._register(obs, [g for g in (pred, self.T_camera_object) if g is not None], t0,
-                              recall=guess is None)
+                              recall=guess is None), obs
 
     def _recall(self, obs: ObjectObservation, t0: float) -> TrackResult | None:
         """Registration's ICP from every remembered view at once; the best at registration's bar, else None."""

@@ -83,6 +83,11 @@ class TrackingNode(UnposeNode):
         if self.tf_mode not in ("none", "guess", "exact"):
             msg = f"tf_camera_poses must be none, guess or exact, not {self.tf_mode!r}"
             raise ValueError(msg)
+        self.tf_rotation_sigma_deg = self.declare_parameter("tf_rotation_sigma_deg", -1.0, ParameterDescriptor(
+            description="with tf_camera_poses guess: how far the TF pose's rotation may be off (deg; an arm's "
+                        "hand-eye error, a SLAM system's drift): the pose is held near it; < 0 = not held; "
+                        "may change at run time",
+        )).value
         self.per_frame = self.declare_parameter("estimation", "tracking", ParameterDescriptor(
             description="tracking | per-frame (every frame registered from the model alone); may change at run time",
         )).value == "per-frame"
@@ -144,12 +149,19 @@ class TrackingNode(UnposeNode):
                                     background_threads=registration_threads)
 
     def _on_set_parameters(self, params: list[Parameter]) -> SetParametersResult:
-        """``estimation`` may change while running (a benchmark switches to per-frame for its test frames)."""
+        """``estimation`` and ``tf_rotation_sigma_deg`` may change while running.
+
+        A benchmark switches to per-frame for its test frames, and gives each reference its odometry's drift.
+        """
         for p in params:
             if p.name == "estimation":
                 if p.value not in ("tracking", "per-frame"):
                     return SetParametersResult(successful=False, reason="estimation: tracking or per-frame")
                 self.per_frame = p.value == "per-frame"
+            elif p.name == "tf_rotation_sigma_deg":
+                if not isinstance(p.value, float) or not np.isfinite(p.value):
+                    return SetParametersResult(successful=False, reason="tf_rotation_sigma_deg: a finite number")
+                self.tf_rotation_sigma_deg = p.value
         return SetParametersResult(successful=True)
 
     # --- models and backend answers ---------------------------------------------------------------
@@ -361,7 +373,8 @@ class TrackingNode(UnposeNode):
         guess = None if T_wc is None or self.tf_mode != "exact" else stage.world_guess(T_wc)
         if guess is not None:
             return stage.at_pose(frame, mask, guess, force_keyframe=capture)
-        outcome = stage.track(frame, mask, T_world_camera=T_wc, force_keyframe=capture,
+        sigma = self.tf_rotation_sigma_deg if T_wc is not None and self.tf_rotation_sigma_deg >= 0 else None
+        outcome = stage.track(frame, mask, T_world_camera=T_wc, guess_rotation_sigma_deg=sigma, force_keyframe=capture,
                               defer_registration=self.threads.defer_registrations)
         if outcome.result.state == TrackingState.RELOCALIZING and self.threads.defer_registrations:
             self.threads.relocate(track, frame, mask, self._relocated)

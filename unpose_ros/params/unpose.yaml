@@ -76,6 +76,7 @@
     publish_tf: true
     estimation: tracking         # tracking | per-frame (every frame registered from the model alone: the benchmark protocol)
     tf_camera_poses: none        # none | guess | exact: camera pose from /tf (world_frame -> camera) as the tracker's start, or as the pose
+    tf_rotation_sigma_deg: -1.0  # with guess: how far the TF rotation may be off (deg); the pose is held near it (< 0 = not held)
     relocalization_wait_s: 0.0   # wait for the backend's answer before publishing a lost frame (lockstep replays)
     relocalization_period_s: 1.0
     registration: background     # background | inline: a frame needing a global registration answers RELOCALIZING while it runs
