@@ -105,6 +105,20 @@ def test_a_guess_held_as_far_as_it_may_be_off_keeps_a_distorted_model_from_turni
     assert pose_error(loose.T_camera_object, T_true)[1] > 3.5
     floor = TrackerConfig().setup(sheared).track(frame, mask, guess=guess, guess_rotation_sigma_deg=0.0)
     np.testing.assert_allclose(floor.T_camera_object, held.T_camera_object, atol=1e-9)
+    capped = TrackerConfig(max_held_guess_sigma_deg=0.4).setup(sheared)  # a guess stated worse than this: not held
+    np.testing.assert_allclose(capped.track(frame, mask, guess=guess, guess_rotation_sigma_deg=0.5).T_camera_object,
+                               free.T_camera_object)
+
+
+def test_a_pose_the_view_places_far_from_a_wrong_guess_is_not_dragged_back_to_it(mesh: TexturedMesh,  # noqa: F811
+                                                                                  model: ObjectModel) -> None:  # noqa: F811
+    T_true = random_pose(5)
+    frame, mask = view(mesh, T_true)
+    guess = drifted(T_true, (0.05, 0.03, 0.04), 40.0, seed=5)  # a guess 40 deg and 7 cm off
+    free = TrackerConfig().setup(model).track(frame, mask, guess=guess)
+    assert pose_error(free.T_camera_object, T_true)[1] < 2.0  # the guided fit found the view
+    held = TrackerConfig().setup(model).track(frame, mask, guess=guess, guess_rotation_sigma_deg=0.5)
+    np.testing.assert_allclose(held.T_camera_object, free.T_camera_object)  # held near the guess: not healthy
 
 
 def test_a_guess_icp_can_refine_costs_no_guided_fit_and_only_one_it_cannot_is_fitted(

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -19,10 +19,10 @@ from scipy.spatial.transform import Rotation
 from unpose_core.geometry.pointcloud import rotation_angle_deg
 from unpose_core.tracking.errors import TrackingError
 from unpose_core.tracking.guided import GuidedFitConfig, fit_near_guess
-from unpose_core.tracking.icp import IcpConfig, ModelIcp
+from unpose_core.tracking.icp import ModelIcp
 from unpose_core.tracking.observation import ObjectObservation, observe
-from unpose_core.tracking.refine import IcpRefiner, PoseRefiner, RenderRefineConfig, RenderRefiner
-from unpose_core.tracking.registration import Registrar, RegistrationConfig
+from unpose_core.tracking.refine import IcpRefiner, PoseRefiner, RenderRefiner
+from unpose_core.tracking.registration import Registrar
 from unpose_core.tracking.scoring import score_poses
 from unpose_core.tracking.types import ObjectModel, TrackingState, TrackResult
 from unpose_core.tracking.view_memory import ViewMemory
@@ -34,76 +34,9 @@ if TYPE_CHECKING:
 
     from unpose_core.gaussians.field import GaussianField
     from unpose_core.interfaces import FloatArray, RgbdFrame
+    from unpose_core.tracking.tracker_config import TrackerConfig
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """Tracking thresholds and the refinement chain."""
-
-    registration: RegistrationConfig = field(default_factory=RegistrationConfig)
-    icp: IcpConfig = field(default_factory=lambda: IcpConfig(distances=(0.05, 0.02), iterations=(10, 10),
-                                                             max_points=1500))
-    """Frame-to-frame ICP (the motion since the last frame is small). 1500 of the 3000 observed points: 800
-    drifted on the mug's near-symmetric body (bench-tracking 56 % of frames within 5 mm / 5 deg, 90 % here)."""
-    render_refine: RenderRefineConfig | None = None
-    """Render-and-compare refinement after ICP (needs the field); None = ICP only."""
-    min_inlier_ratio: float = 0.45
-    """Health (a): below this share of explained object pixels the track is lost."""
-    max_discrepancy_fraction: float = 0.03
-    """Health (b): median observed-to-model distance above this fraction of the diameter = lost."""
-    min_registration_score: float = 0.3
-    """A registration scoring less is not trusted (state LOST)."""
-    min_pixels: int = 50
-    """Fewer masked pixels with depth: no estimate this frame."""
-    max_observed_points: int = 3000
-    """Observed cloud budget."""
-    guided: GuidedFitConfig | None = field(default_factory=GuidedFitConfig)
-    """An independent guess (odometry, forward kinematics) that ICP cannot refine to a healthy pose is fitted
-    with its rotation as a prior (:mod:`unpose_core.tracking.guided`) before global registration; None = not."""
-    guided_from_both: bool = False
-    """The guided fit also starts from the guess's own translation, the better score wins. Off: on LM-O
-    (ape, N = 16, estimated, 3 seeds) it placed seed 0's references 1-3 mm off instead of 10-27 mm
-    (ADD AUC 92.9 against 79.6) but let seed 2's late references stop 30 mm off where the guess was
-    55-85 mm off (62.2 against 92.1): a start near a far guess converged to a wrong fit that a bent
-    model scored higher."""
-    guess_cone_deg: float = 10.0
-    """ICP from an independent guess that turns it more than this is not accepted (the guided fit is next):
-    on a box seen 50 deg round it slid 90 deg onto a geometrically equivalent face."""
-    min_guess_rotation_sigma_deg: float = 0.5
-    """Floor of :meth:`Tracker.track`'s ``guess_rotation_sigma_deg`` (the benchmark's odometry model gives
-    references a few frames from the first 0.3-0.5 deg; measured with this floor)."""
-    min_guided_inlier_ratio: float = 0.3
-    """Health (a) of a guided fit: the guess vouches for the rotation, so a young model that explains only
-    part of a new side still places it (LM-O references at their true pose: 0.31-0.62; the backend's
-    verification is the gate before fusion)."""
-    retrack_frames: int = 15
-    """After a loss, frames in which ICP from the last healthy pose is tried before a global registration
-    (0 = never): a brief occlusion or a bad depth frame ends without a 0.2-0.5 s registration, and a
-    provisional model gets its object back without a registration."""
-    second_chance_icp: bool = True
-    """After a failed check, registration's longer ICP from the same prediction before a registration
-    (:meth:`Tracker._second_chance`): a registration's few ms instead of 0.2-0.5 s where it lands (the
-    demo's mug, a model without its prior, 300 frames in lockstep: 52 registrations instead of 60)."""
-    recall_views: int = 12
-    """Distinct healthy views remembered (:mod:`unpose_core.tracking.view_memory`) and tried with ICP before
-    a registration (0 = never): the camera back at a view it tracked before."""
-    recall_distinct_deg: float = 20.0
-    """Views closer than this in rotation ..."""
-    recall_distinct_m: float = 0.05
-    """... and this in translation count as one."""
-    recall_cone_deg: float = 30.0
-    """A recalled fit may lie this far from the nearest remembered view, whichever view it started from (views
-    are 20 deg apart, so the camera's view is often 10-20 deg from the nearest; a demo bag's start is 14 deg
-    from the first view its second pass remembered)."""
-    velocity_damping: float = 0.7
-    """Share of the last inter-frame motion the prediction repeats (1 = constant velocity)."""
-    seed: int = 0
-
-    def setup(self, model: ObjectModel, gaussian_field: GaussianField | None = None) -> Tracker:
-        """Build a tracker for ``model`` (and its field, for render-and-compare)."""
-        return Tracker(self, model, gaussian_field)
 
 
 def _scaled_motion(V: FloatArray, s: float) -> FloatArray:
@@ -185,15 +118,18 @@ class Tracker:
         among its candidates): a young model's registration lands far from a view's true pose.
 
         ``guess_rotation_sigma_deg``: how far the guess's rotation may be off (odometry's drift since the
-        first view, an arm's hand-eye error). Given, the pose found is fitted once more with the guess's
-        rotation as a prior of that weight (:meth:`_held_near_guess`); None = ICP's rotation as it is.
+        first view, an arm's hand-eye error). Given, a pose tracked from the guess is fitted once more with
+        the guess's rotation as a prior of that weight (:meth:`_held_near_guess`); None = ICP's rotation as it is.
 
         ``register=False``: where global registration would come next, return at once in state RELOCALIZING
         (the last pose kept) and leave it to :meth:`register` (a node runs it beside the frame stream).
         """
         t0 = time.perf_counter()
         result, obs = self._track(frame, mask, guess, register, t0)
-        if guess is None or guess_rotation_sigma_deg is None or obs is None or result.state != TrackingState.OK:
+        # A global registration is not held: it is an answer of its own, which a pose far from the guess
+        # (dragged back near it here) would hide from the backend's odometry veto.
+        if (guess is None or guess_rotation_sigma_deg is None or obs is None or result.state != TrackingState.OK
+                or result.registered or guess_rotation_sigma_deg > self.cfg.max_held_guess_sigma_deg):
             return result
         return self._held_near_guess(result, obs, np.asarray(guess, np.float64), guess_rotation_sigma_deg, t0)
 
@@ -209,7 +145,8 @@ class Tracker:
         start = np.array(result.T_camera_object, np.float64)
         start[:3, :3] = guess[:3, :3]
         cfg = replace(self.cfg.guided or GuidedFitConfig(),
-                      rotation_sigma_deg=max(sigma_deg, self.cfg.min_guess_rotation_sigma_deg))
+                      rotation_sigma_deg=max(sigma_deg * self.cfg.guess_rotation_sigma_scale,
+                                             self.cfg.min_guess_rotation_sigma_deg))
         T = fit_near_guess(self.icp, obs.points, start, cfg, from_cloud=False)
         score, inliers, disc = self.health(obs, T)
         if not self._healthy(inliers, disc):
