@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import typing
 from typing import TYPE_CHECKING
 
 import pytest
@@ -110,3 +112,20 @@ def test_literal_choices_are_checked_at_once_and_listed() -> None:
 def test_fixed_length_tuples_need_every_value() -> None:
     with pytest.raises(OverrideError, match="needs 3 comma-separated values"):
         apply_overrides(RenderSettings(), ["background=0.5,0.5"])
+
+
+def test_every_annotation_of_the_session_config_tree_resolves_at_run_time() -> None:
+    """--set parses a value by its field's annotation: a config class whose field types hide behind
+    TYPE_CHECKING would leave those fields unparsable (TrackerConfig.render_refine once did)."""
+    seen: set[type] = set()
+    todo: list[type] = [UnposeMethodConfig]
+    while todo:
+        cls = todo.pop()
+        if cls in seen:
+            continue
+        seen.add(cls)
+        hints = typing.get_type_hints(cls)  # NameError where an annotation's name is not importable there
+        for f in dataclasses.fields(cls):
+            todo.extend(arg for arg in (hints[f.name], *typing.get_args(hints[f.name]))
+                        if dataclasses.is_dataclass(arg) and isinstance(arg, type))
+    assert len(seen) > 10  # the walk reached the nested configs

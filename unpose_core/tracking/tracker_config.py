@@ -7,11 +7,11 @@ from typing import TYPE_CHECKING
 
 from unpose_core.tracking.guided import GuidedFitConfig
 from unpose_core.tracking.icp import IcpConfig
+from unpose_core.tracking.refine import RenderRefineConfig  # noqa: TC001 - --set resolves the field's type at run time
 from unpose_core.tracking.registration import RegistrationConfig
 
 if TYPE_CHECKING:
     from unpose_core.gaussians.field import GaussianField
-    from unpose_core.tracking.refine import RenderRefineConfig
     from unpose_core.tracking.tracker import Tracker
     from unpose_core.tracking.types import ObjectModel
 
