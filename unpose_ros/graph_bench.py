@@ -332,8 +332,8 @@ class GraphMethod:
         if ref.T_object_camera is not None:
             d.publish_camera_pose(np.linalg.inv(T_gt_c0) @ ref.T_object_camera, stamp)
         elif ref.odometry_T_ref0_camera is not None:
-            sigma = ref.odometry_rotation_sigma_deg if self.cfg.hold_to_odometry_rotation else None
-            d.set_tf_rotation_sigma(-1.0 if sigma is None else sigma)  # as in process: held as far as it drifted
+            sigma = self.cfg.guess_rotation_sigma_deg(ref)  # as in process: held as far as it drifted
+            d.set_tf_rotation_sigma(-1.0 if sigma is None else sigma)
             d.publish_camera_pose(ref.odometry_T_ref0_camera, stamp)
         with d.cond:
             verdicts = d.counter("backend", "candidates.")

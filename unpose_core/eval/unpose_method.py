@@ -49,6 +49,10 @@ class UnposeMethodConfig:
     # The odometry veto of estimated references is the backend's verification (one rule for the graph and
     # the benchmark): session.verification.max_guess_deviation_m / _deg.
 
+    def guess_rotation_sigma_deg(self, ref: ReferenceView) -> float | None:
+        """A reference's stated odometry rotation error where the hold is on, else None (both wirings ask here)."""
+        return ref.odometry_rotation_sigma_deg if self.hold_to_odometry_rotation else None
+
 
 class UnposeMethod:
     """``unpose bench --method unpose`` (and the ablations registered beside it)."""
@@ -94,9 +98,9 @@ class UnposeMethod:
                 if ref.odometry_T_ref0_camera is not None and self.session.tracking.T_world_object is None:
                     # the odometry's world is the first camera
                     self.session.tracking.anchor_world(np.eye(4))
-                sigma = ref.odometry_rotation_sigma_deg if self.cfg.hold_to_odometry_rotation else None
                 outcome = self.session.track_outcome(o.frame, o.mask, T_world_camera=ref.odometry_T_ref0_camera,
-                                                     guess_rotation_sigma_deg=sigma, force_keyframe=True)
+                                                     guess_rotation_sigma_deg=self.cfg.guess_rotation_sigma_deg(ref),
+                                                     force_keyframe=True)
                 verdict = outcome.verdict  # type: ignore[assignment]  # None: not located
             log.info("reference %d: %s", o.im_id, "fused" if verdict is not None and verdict.accepted
                      else f"left out ({'not located' if verdict is None else verdict.reason})")
